@@ -66,6 +66,8 @@ class Args:
     """make torch use deterministic algorithms (identical runs for identical seeds on CPU)"""
     cuda: bool = True
     """use CUDA when it is available"""
+    torch_threads: int = 0
+    """torch intra-op CPU threads (0: torch's default, one per core)"""
     capture_video: bool = False
     """write eval episodes as mp4 (frame | VAE reconstruction | decoded goal) to the run folder"""
     save_model: bool = False
@@ -110,6 +112,8 @@ class Args:
     """VAE updates on the random-phase frames before PPO starts"""
     vae_updates_per_rollout: int = 8
     """VAE updates after each PPO rollout"""
+    state_decoder_std: float = 0.1
+    """std of the state VAE's Gaussian decoder (1.0 collapses the latent at beta 4: KL 0.000)"""
 
     # --- goal space [4.2] and learning progress [4.3.3] ---
     num_goals: int = 16
@@ -197,6 +201,21 @@ def cartpole_metrics(physics) -> dict:
     return {"pole_angle": float(np.arctan2(np.sin(angle), np.cos(angle)))}
 
 
+def step_metrics(info: dict, done: np.ndarray, key: str = "metrics/pole_angle") -> np.ndarray:
+    """(num_envs, action_repeat) metric values of this step; an env whose episode just ended
+    reports them in final_info (gymnasium's same-step autoreset)."""
+    values = np.array(info[key]) if key in info else np.zeros_like(info["final_info"][key])
+    if done.any():
+        values[done] = info["final_info"][key][done]
+    return values
+
+
+def probe_targets(pole_angles: np.ndarray) -> np.ndarray:
+    """What the latent should carry for this task: cos and sin of the pole angle (last control
+    step of each decision). A linear probe from mu to these is logged as vae/probe_r2."""
+    return np.stack([np.cos(pole_angles[..., -1]), np.sin(pole_angles[..., -1])], axis=-1)
+
+
 def longest_run(mask: np.ndarray) -> int:
     """Length of the longest run of consecutive True values."""
     best = run = 0
@@ -253,8 +272,9 @@ class PixelVAE(nn.Module):
 class StateVAE(nn.Module):
     """The same VAE for --obs-type state: MLP encoder and decoder, Gaussian decoder."""
 
-    def __init__(self, obs_dim: int, latent_dim: int, hidden: int = 256):
+    def __init__(self, obs_dim: int, latent_dim: int, decoder_std: float = 0.1, hidden: int = 256):
         super().__init__()
+        self.decoder_std = decoder_std
         self.encoder = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
         self.to_mu = nn.Linear(hidden, latent_dim)
         self.to_logvar = nn.Linear(hidden, latent_dim)
@@ -270,8 +290,10 @@ class StateVAE(nn.Module):
         return self.decoder(z)
 
     def reconstruction_loss(self, z, x):
-        """-log p(x|z) under a unit-variance Gaussian decoder (up to a constant), summed over dims."""
-        return 0.5 * (self.decoder(z) - x).pow(2).sum(1)
+        """-log p(x|z) under a Gaussian decoder of fixed std (up to a constant), summed over dims.
+        The std sets how much reconstruction is worth against beta * KL: at std 1 a 5-d state is
+        cheaper to forget than to encode and the latent collapses (measured: KL 0.000)."""
+        return 0.5 * ((self.decoder(z) - x) / self.decoder_std).pow(2).sum(1)
 
 
 def vae_loss(vae, x, beta: float):
@@ -514,11 +536,12 @@ def validate_args(args: Args) -> Optional[str]:
     positive = ["action_repeat", "num_envs", "total_timesteps", "latent_dim", "vae_batch_size", "vae_buffer_size",
                 "num_goals", "goal_refresh_every", "kmeans_sample", "kmeans_iters", "goal_horizon",
                 "competence_window", "latent_stack", "novelty_k", "novelty_memory", "num_steps", "num_minibatches",
-                "update_epochs", "hidden_size", "eval_episodes", "success_steps", "learning_rate", "vae_lr"]
+                "update_epochs", "hidden_size", "eval_episodes", "success_steps", "learning_rate", "vae_lr",
+                "state_decoder_std"]
     for name in positive:
         if getattr(args, name) <= 0:
             return f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}"
-    non_negative = ["random_steps", "vae_warmup_updates", "vae_updates_per_rollout", "checkpoint_every", "eval_every",
+    non_negative = ["torch_threads", "random_steps", "vae_warmup_updates", "vae_updates_per_rollout", "checkpoint_every", "eval_every",
                     "beta", "w1", "alpha", "w2", "beta_lp", "w_goal", "extrinsic_coef", "ent_coef", "vf_coef",
                     "max_grad_norm", "clip_coef", "success_angle"]
     for name in non_negative:
@@ -585,6 +608,8 @@ def main(args: Args) -> dict:
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
     if args.torch_deterministic:
         torch.use_deterministic_algorithms(True, warn_only=True)
     rng = np.random.default_rng(args.seed)  # goal sampling, buffer sampling
@@ -605,7 +630,7 @@ def main(args: Args) -> dict:
     if args.obs_type == "pixels":
         vae = PixelVAE(obs_shape[0], args.latent_dim).to(device)
     else:
-        vae = StateVAE(obs_shape[0], args.latent_dim).to(device)
+        vae = StateVAE(obs_shape[0], args.latent_dim, args.state_decoder_std).to(device)
     vae_optimizer = torch.optim.Adam(vae.parameters(), lr=args.vae_lr)
     policy_input_dim = (args.latent_stack + 1) * args.latent_dim
     agent = Agent(policy_input_dim, action_dim, args.hidden_size).to(device)
@@ -672,7 +697,7 @@ def main(args: Args) -> dict:
     # --- evaluation [4.6.3 step 7]: mean action, conditioned on the task goal -------------------
     @torch.no_grad()
     def evaluate(eval_index: int, record_video: bool) -> dict:
-        obs, _ = eval_envs.reset(seed=args.seed + 1_000_003 * (eval_index + 1))
+        obs, _ = eval_envs.reset(seed=args.seed + 1_000_003 + global_step)
         stack = start_stack(encode(obs))
         goal = goal_space.centroids[goal_space.task_goal].to(device).expand(args.eval_episodes, -1)
         returns = np.zeros(args.eval_episodes)
@@ -684,16 +709,14 @@ def main(args: Args) -> dict:
             action = torch.max(torch.min(mean_action, action_high), action_low)
             obs, reward, terminated, truncated, info = eval_envs.step(action.cpu().numpy())
             done = terminated | truncated
-            step_info = dict(info)
             if done.any():
-                step_info = info["final_info"]
                 final_obs = np.stack([info["final_obs"][i] if done[i] else obs[i] for i in range(len(obs))])
             else:
                 final_obs = obs
             returns += reward * ~finished
-            for i in range(args.eval_episodes):
-                if not finished[i]:
-                    angles[i].extend(step_info["metrics/pole_angle"][i])
+            pole_angles = step_metrics(info, done)
+            for i in np.flatnonzero(~finished):
+                angles[i].extend(pole_angles[i])
             z = encode(final_obs)
             if record_video and not finished[0]:
                 frames.append(video_frame(final_obs[0], z[0], goal[0]))
@@ -732,7 +755,8 @@ def main(args: Args) -> dict:
         discounted_return = checkpoint["discounted_return"]
         global_step, iteration, eval_index = checkpoint["global_step"], checkpoint["iteration"], checkpoint["eval_index"]
         eval_history = checkpoint["eval_history"]
-        writer_purge_step = global_step
+        # Events at the checkpoint's own step were written before it was saved: keep them.
+        writer_purge_step = global_step + 1
     writer = make_writer(run_path, args, purge_step=writer_purge_step)
     progress = ProgressLine(args.total_timesteps, start_step=global_step)
 
@@ -842,6 +866,7 @@ def main(args: Args) -> dict:
     step_goals = np.zeros((T, N), dtype=np.int64)
     step_lp = np.zeros((T, N), dtype=np.float32)
     task_rewards = np.zeros((T, N), dtype=np.float32)
+    step_probe_targets = np.zeros((T, N, 2), dtype=np.float32)
     dones = np.zeros((T, N), dtype=bool)
     truncations = np.zeros((T, N), dtype=bool)
     final_inputs = {}  # (t, i) -> policy input of the last state of an episode cut at the time limit
@@ -881,6 +906,7 @@ def main(args: Args) -> dict:
             z_all = encode(np.concatenate([real_next_obs, obs[done]]) if done.any() else real_next_obs)
             z_next = z_all[:N]
             next_latents[t], task_rewards[t], dones[t], truncations[t] = z_next, reward, done, truncated & ~terminated
+            step_probe_targets[t] = probe_targets(step_metrics(info, done))
 
             # Goal attempts [4.3.3]: success when z' enters the goal's radius within the horizon.
             reached = ((z_next - centroids[goals]).norm(dim=1) <= radius[goals]).cpu().numpy()
@@ -989,6 +1015,7 @@ def main(args: Args) -> dict:
             "losses/entropy": entropy_loss.item(), "losses/approx_kl": approx_kl.item(),
             "losses/clipfrac": float(np.mean(clipfracs)), "losses/explained_variance": explained_var,
             "vae/recon_loss": recon, "vae/kl": kl,
+            "vae/probe_r2": linear_probe_r2(next_latents.cpu(), step_probe_targets),
             "intrinsic/novelty": float(novelty_term.mean()), "intrinsic/learning_progress": float(step_lp.mean()),
             "intrinsic/goal_term": float(goal_term.mean()),
             "reward/extrinsic": float(task_rewards.mean()), "reward/total": float(total_reward.mean()),
@@ -1029,6 +1056,23 @@ def main(args: Args) -> dict:
     if interrupted:
         sys.exit(130)
     return summary
+
+
+def linear_probe_r2(latents: torch.Tensor, targets: np.ndarray) -> float:
+    """How much of the task state a linear map from mu recovers (SPEC "known risks"): latents
+    (T, N, d) and targets (T, N, m) of one rollout; fit on half the envs, R^2 on the other half
+    (on the two halves of the rollout with one env), averaged over target dims."""
+    x = torch.cat([latents.double(), torch.ones(*latents.shape[:2], 1, dtype=torch.float64)], dim=2)
+    y = torch.as_tensor(targets, dtype=torch.float64)
+    if x.shape[1] == 1:
+        x, y = x.transpose(0, 1), y.transpose(0, 1)  # split along time instead
+    half = x.shape[1] // 2
+    x_fit, y_fit = x[:, :half].reshape(-1, x.shape[2]), y[:, :half].reshape(-1, y.shape[2])
+    x_test, y_test = x[:, half:].reshape(-1, x.shape[2]), y[:, half:].reshape(-1, y.shape[2])
+    weights = torch.linalg.lstsq(x_fit, y_fit).solution
+    residual = ((y_test - x_test @ weights) ** 2).sum(0)
+    total = ((y_test - y_test.mean(0)) ** 2).sum(0).clamp_min(1e-12)
+    return float((1 - residual / total).mean())
 
 
 def summarise(eval_history: list, global_step: int, progress: ProgressLine) -> dict:

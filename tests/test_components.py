@@ -1,0 +1,199 @@
+"""The algorithm's pieces in isolation: VAE, k-means goal space, novelty, competence/LP, success rule."""
+
+import numpy as np
+import pytest
+import torch
+
+import gsf_ppo_cartpole as gsf
+
+
+# --- beta-VAE ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("channels", [3, 4])
+def test_pixel_vae_shapes(channels):
+    vae = gsf.PixelVAE(channels, 32)
+    x = torch.rand(5, channels, 64, 64)
+    mu, logvar = vae.encode(x)
+    assert mu.shape == (5, 32) and logvar.shape == (5, 32)
+    recon = vae.decode(mu)
+    assert recon.shape == x.shape and recon.min() >= 0 and recon.max() <= 1
+
+
+def test_state_vae_shapes():
+    vae = gsf.StateVAE(5, 32)
+    mu, logvar = vae.encode(torch.randn(7, 5))
+    assert mu.shape == logvar.shape == (7, 32)
+    assert vae.decode(mu).shape == (7, 5)
+
+
+@pytest.mark.parametrize("kind", ["pixels", "state"])
+def test_vae_loss_falls_on_a_fixed_batch(kind):
+    torch.manual_seed(0)
+    if kind == "pixels":
+        # structured frames (a bright square at a different place in each) that a VAE can learn
+        x = torch.full((16, 3, 64, 64), 0.1)
+        for i in range(16):
+            r, c = 4 * (i % 4) + 8, 4 * (i // 4) + 8
+            x[i, :, r : r + 24, c : c + 24] = 0.9
+        vae = gsf.PixelVAE(3, 32)
+    else:
+        vae, x = gsf.StateVAE(5, 32), torch.randn(16, 5)
+    optimizer = torch.optim.Adam(vae.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(40):
+        loss, _, _ = gsf.vae_loss(vae, x, beta=4.0)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert np.mean(losses[-5:]) < 0.9 * np.mean(losses[:5])
+
+
+def test_kl_term_is_scaled_by_beta():
+    torch.manual_seed(0)
+    vae = gsf.StateVAE(5, 8)
+    x = torch.randn(10, 5)
+    results = {}
+    for beta in (0.0, 1.0, 4.0):
+        torch.manual_seed(1)  # same reparameterisation noise for each beta
+        results[beta] = gsf.vae_loss(vae, x, beta)
+    (loss0, recon0, kl0), (loss1, _, kl1), (loss4, _, kl4) = results[0.0], results[1.0], results[4.0]
+    assert kl0.item() > 0
+    assert loss0.item() == pytest.approx(recon0.item())
+    assert (loss4 - loss0).item() == pytest.approx(4 * kl4.item(), rel=1e-5)
+    assert (loss1 - loss0).item() == pytest.approx(kl1.item(), rel=1e-5)
+
+
+def test_kl_is_zero_for_the_prior():
+    class Prior(torch.nn.Module):
+        def encode(self, x):
+            return torch.zeros(len(x), 4), torch.zeros(len(x), 4)
+
+        def reconstruction_loss(self, z, x):
+            return torch.zeros(len(x))
+
+    _, _, kl = gsf.vae_loss(Prior(), torch.zeros(3, 2), beta=4.0)
+    assert kl.item() == pytest.approx(0.0, abs=1e-7)
+
+
+# --- k-means goal space --------------------------------------------------------------------------
+def planted_blobs(seed=0, k=5, per=200, dim=8, spread=0.1):
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.randn(k, dim, generator=g) * 5
+    points = torch.cat([c + spread * torch.randn(per, dim, generator=g) for c in centres])
+    return centres, points
+
+
+def test_kmeans_recovers_planted_blobs():
+    centres, points = planted_blobs()
+    space = gsf.GoalSpace(5, 8)
+    labels = space.refresh(points, torch.zeros(len(points)), iters=25, generator=torch.Generator().manual_seed(0))
+    # every planted centre has a centroid within the blob's spread
+    nearest = torch.cdist(centres, space.centroids).min(1).values
+    assert nearest.max() < 0.1
+    # every blob is one cluster
+    for b in range(5):
+        assert len(labels[b * 200 : (b + 1) * 200].unique()) == 1
+    # reach radius is the median member distance: ~ spread * sqrt(dim)
+    assert torch.all((space.radius > 0.1) & (space.radius < 0.5))
+
+
+def test_warm_started_refresh_keeps_goal_identities():
+    centres, points = planted_blobs(seed=1)
+    space = gsf.GoalSpace(5, 8)
+    space.refresh(points, torch.zeros(len(points)), 25, torch.Generator().manual_seed(0))
+    before = space.centroids.clone()
+    # The data drifts a little and arrives in another order: goal i must stay goal i.
+    perm = torch.randperm(len(points), generator=torch.Generator().manual_seed(2))
+    drifted = points[perm] + 0.2
+    space.refresh(drifted, torch.zeros(len(points)), 25, torch.Generator().manual_seed(3))
+    assert torch.equal(torch.cdist(space.centroids, before).argmin(1), torch.arange(5))
+    assert (space.centroids - before).norm(dim=1).max() < 1.0
+
+
+def test_task_goal_is_the_cluster_with_highest_task_reward():
+    centres, points = planted_blobs(seed=4)
+    rewards = torch.zeros(len(points))
+    rewards[600:800] = 1.0  # blob 3 is where the task pays
+    space = gsf.GoalSpace(5, 8)
+    space.refresh(points, rewards, 25, torch.Generator().manual_seed(0))
+    assert torch.cdist(space.centroids[space.task_goal][None], centres).argmin().item() == 3
+
+
+# --- novelty ---------------------------------------------------------------------------------------
+def test_far_point_is_more_novel_than_near_point():
+    memory = gsf.NoveltyMemory(capacity=500, latent_dim=4, k=5)
+    memory.add(torch.randn(400, 4, generator=torch.Generator().manual_seed(0)))
+    near, far = torch.zeros(1, 4), torch.full((1, 4), 6.0)
+    n_near, n_far = memory.novelty(near).item(), memory.novelty(far).item()
+    assert n_far > 3 * n_near
+
+
+def test_novelty_memory_is_fifo():
+    memory = gsf.NoveltyMemory(capacity=10, latent_dim=2, k=1)
+    memory.add(torch.zeros(10, 2))
+    memory.add(torch.full((10, 2), 5.0))  # pushes out every zero
+    assert memory.size == 10
+    assert memory.novelty(torch.zeros(1, 2)).item() == pytest.approx(np.sqrt(50))
+
+
+# --- competence and learning progress (eq. 4.5-4.6) ----------------------------------------------
+def test_competence_is_success_fraction_over_window():
+    tracker = gsf.CompetenceTracker(num_goals=2, window=4)
+    for outcome in [1, 0, 1, 1]:
+        tracker.record(0, bool(outcome))
+    assert tracker.competence(0) == pytest.approx(0.75)
+    assert tracker.competence(1) == 0.0
+    assert tracker.learning_progress(0) == 0.0  # needs two windows
+
+
+def test_learning_progress_is_absolute_change_between_windows():
+    tracker = gsf.CompetenceTracker(num_goals=3, window=4)
+    for outcome in [0, 0, 0, 1] + [1, 1, 1, 0]:  # improving: 0.25 -> 0.75
+        tracker.record(0, bool(outcome))
+    for outcome in [1, 1, 1, 1] + [0, 1, 0, 0]:  # getting worse: 1.0 -> 0.25
+        tracker.record(1, bool(outcome))
+    for outcome in [1, 0] * 4:  # flat: 0.5 -> 0.5
+        tracker.record(2, bool(outcome))
+    np.testing.assert_allclose(tracker.all_lp(), [0.5, 0.75, 0.0])
+    # the window slides: two more successes at goal 0 -> windows [0,1,1,1] and [1,0,1,1]
+    tracker.record(0, True)
+    tracker.record(0, True)
+    assert tracker.learning_progress(0) == pytest.approx(0.0)
+
+
+def test_goal_sampling_follows_learning_progress():
+    tracker = gsf.CompetenceTracker(num_goals=4, window=2)
+    rng = np.random.default_rng(0)
+    uniform = np.bincount(tracker.sample_goals(4000, 0.2, rng), minlength=4) / 4000
+    np.testing.assert_allclose(uniform, 0.25, atol=0.03)
+    for outcome in [0, 0, 1, 1]:
+        tracker.record(2, bool(outcome))  # only goal 2 shows progress
+    freq = np.bincount(tracker.sample_goals(4000, 0.2, rng), minlength=4) / 4000
+    np.testing.assert_allclose(freq, [0.05, 0.05, 0.85, 0.05], atol=0.03)
+
+
+# --- success rule (eq. 4.13) ----------------------------------------------------------------------
+def make_args(**kw):
+    return gsf.Args(**kw)
+
+
+def test_success_rule_on_pole_angle_traces():
+    args = make_args()
+    hanging = np.full(1000, np.pi)
+    assert not gsf.episode_success(hanging, args)
+    swing_up = np.concatenate([np.linspace(np.pi, 0.0, 300), np.zeros(700)])
+    assert gsf.episode_success(swing_up, args)
+    # 99 consecutive upright steps, then a wobble, repeatedly: never 100 in a row
+    wobble = np.tile(np.concatenate([np.zeros(99), [0.5]]), 10)
+    assert not gsf.episode_success(wobble, args)
+    exactly = np.concatenate([np.full(450, 2.0), np.full(100, -0.25), np.full(450, 2.0)])
+    assert gsf.episode_success(exactly, args)
+    # the tolerance is on |theta|: negative angles count the same as positive ones
+    assert not gsf.episode_success(np.full(1000, -0.3), args)
+    assert gsf.episode_success(np.full(1000, -0.3), make_args(success_angle=0.31))
+    assert not gsf.episode_success(exactly, make_args(success_steps=101))
+
+
+def test_longest_run():
+    assert gsf.longest_run(np.array([1, 1, 0, 1, 1, 1, 0], bool)) == 3
+    assert gsf.longest_run(np.zeros(5, bool)) == 0

@@ -1,0 +1,128 @@
+"""Short real runs of the script: logging keys, checkpoint + resume, determinism, bad input."""
+
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "gsf_ppo_cartpole.py")
+
+# Small but complete: random phase, VAE warm-up, goal refreshes, PPO iterations, 2 evals, checkpoints.
+SMALL = [
+    "--total-timesteps", "4000", "--random-steps", "1000", "--vae-warmup-updates", "10", "--num-envs", "2",
+    "--num-steps", "64", "--num-minibatches", "4", "--update-epochs", "2", "--eval-every", "2000",
+    "--eval-episodes", "2", "--goal-refresh-every", "1000", "--checkpoint-every", "1000", "--num-goals", "8",
+    "--kmeans-sample", "256", "--vae-updates-per-rollout", "2", "--competence-window", "2",
+]
+
+CLEANRL_KEYS = ["charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate",
+                "losses/value_loss", "losses/policy_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac",
+                "losses/explained_variance"]
+OUR_KEYS = ["eval/episodic_return", "eval/success_rate", "vae/recon_loss", "vae/kl", "intrinsic/novelty",
+            "intrinsic/learning_progress", "intrinsic/goal_term", "reward/extrinsic", "reward/total",
+            "goals/competence_mean", "goals/lp_mean", "goals/reach_rate", "goals/task_goal"]
+
+
+def run_script(tmp_path, *extra, check=True):
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONWARNINGS="ignore")
+    cmd = [sys.executable, SCRIPT, "--run-dir", str(tmp_path), *SMALL, *extra]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    if check and result.returncode != 0:
+        raise AssertionError(f"exit {result.returncode}\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}")
+    return result
+
+
+def only_run_dir(tmp_path):
+    (run_dir,) = glob.glob(os.path.join(str(tmp_path), "cartpole-swingup__*"))
+    return run_dir
+
+
+def scalars(run_dir):
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0, "images": 0})
+    acc.Reload()
+    return acc
+
+
+@pytest.mark.parametrize("obs_type", ["state", "pixels"])
+def test_smoke_run_writes_the_logging_keys(tmp_path, obs_type):
+    result = run_script(tmp_path, "--obs-type", obs_type, "--vector-env", "async" if obs_type == "state" else "sync")
+    run_dir = only_run_dir(tmp_path)
+    acc = scalars(run_dir)
+    tags = set(acc.Tags()["scalars"])
+    missing = [k for k in CLEANRL_KEYS + OUR_KEYS if k not in tags]
+    assert not missing, f"missing TensorBoard keys: {missing}"
+    assert "hyperparameters/text_summary" in acc.Tags()["tensors"]
+    if obs_type == "pixels":
+        assert {"vae/reconstructions", "goals/decoded_centroids"} <= set(acc.Tags()["images"])
+    evals = json.load(open(os.path.join(run_dir, "eval_history.json")))["evals"]
+    assert [e["step"] for e in evals] == [2032, 4080] or len(evals) >= 2
+    for e in evals:
+        assert 0 <= e["episodic_return"] <= 1000 and 0 <= e["success_rate"] <= 1
+    assert os.path.isfile(os.path.join(run_dir, "last.ckpt"))
+    assert "steps/s" in result.stdout and "ETA" in result.stdout
+
+
+def test_checkpoint_loads_and_resumes(tmp_path):
+    run_script(tmp_path, "--obs-type", "state", "--vector-env", "sync")
+    run_dir = only_run_dir(tmp_path)
+    first_steps = [e.step for e in scalars(run_dir).Scalars("charts/SPS")]
+    result = run_script(tmp_path, "--obs-type", "state", "--vector-env", "sync", "--total-timesteps", "6000",
+                        "--resume", os.path.join(run_dir, "last.ckpt"))
+    assert "resumed from" in result.stdout and "at env step 4,0" in result.stdout
+    assert only_run_dir(tmp_path) == run_dir, "a resumed run keeps its folder"
+    steps = [e.step for e in scalars(run_dir).Scalars("charts/SPS")]
+    assert steps[: len(first_steps)] == first_steps
+    assert max(steps) >= 6000 and len(steps) == len(set(steps)), "resumed run continues the step axis once"
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["global_step"] >= 6000
+
+
+def test_same_seed_gives_identical_eval_returns(tmp_path):
+    returns = []
+    for name in ("a", "b"):
+        run_script(tmp_path / name, "--obs-type", "state", "--vector-env", "async", "--seed", "3")
+        evals = json.load(open(os.path.join(only_run_dir(tmp_path / name), "eval_history.json")))["evals"]
+        returns.append([e["returns"] for e in evals])
+    assert returns[0] == returns[1]
+    assert len(returns[0]) >= 2
+
+
+BAD_INPUT = [
+    (["--obs-type", "rgb"], "--obs-type must be 'pixels' or 'state'"),
+    (["--num-envs", "0"], "--num-envs must be > 0"),
+    (["--vae-batch-size", "-3"], "--vae-batch-size must be > 0"),
+    (["--num-goals", "5000"], "--num-goals 5000 is larger than"),
+    (["--num-minibatches", "5"], "does not divide into --num-minibatches 5"),
+    (["--resume", "/nonexistent/x.ckpt"], "no such file"),
+]
+
+
+@pytest.mark.parametrize("flags,message", BAD_INPUT)
+def test_bad_input_fails_at_start_with_one_line(tmp_path, flags, message):
+    result = run_script(tmp_path, "--obs-type", "state", *flags, check=False)
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.strip().splitlines() if line]
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], result.stderr
+    assert "Traceback" not in result.stderr
+    assert not glob.glob(os.path.join(str(tmp_path), "*")), "nothing is written on bad input"
+
+
+def test_missing_gl_backend_says_what_to_do(tmp_path):
+    env = dict(os.environ, MUJOCO_GL="nosuchbackend")
+    cmd = [sys.executable, SCRIPT, "--run-dir", str(tmp_path), *SMALL]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    assert result.returncode == 2
+    assert "no working OpenGL backend" in result.stderr and "--obs-type state" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_corrupted_checkpoint_is_refused(tmp_path):
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"GSFPPO-CKPT-v1\n" + b"\x00" * 10)
+    result = run_script(tmp_path / "r", "--obs-type", "state", "--resume", str(bad), check=False)
+    assert result.returncode == 2 and "truncated" in result.stderr and "Traceback" not in result.stderr
