@@ -193,27 +193,19 @@ class Args:
 
 
 # ------------------------------------------------------------------------------------------------
-# Environment: the task's metrics (read inside the env process) and its success rule
+# The task: metrics read inside the env process, what the latent should carry, the success rule
 # ------------------------------------------------------------------------------------------------
-def cartpole_metrics(physics) -> dict:
+def task_metrics(physics) -> dict:
     """Pole angle from upright in radians, wrapped to [-pi, pi] (0 = upright)."""
     angle = float(physics.named.data.qpos["hinge_1"][0])
     return {"pole_angle": float(np.arctan2(np.sin(angle), np.cos(angle)))}
 
 
-def step_metrics(info: dict, done: np.ndarray, key: str = "metrics/pole_angle") -> np.ndarray:
-    """(num_envs, action_repeat) metric values of this step; an env whose episode just ended
-    reports them in final_info (gymnasium's same-step autoreset)."""
-    values = np.array(info[key]) if key in info else np.zeros_like(info["final_info"][key])
-    if done.any():
-        values[done] = info["final_info"][key][done]
-    return values
-
-
-def probe_targets(pole_angles: np.ndarray) -> np.ndarray:
-    """What the latent should carry for this task: cos and sin of the pole angle (last control
-    step of each decision). A linear probe from mu to these is logged as vae/probe_r2."""
-    return np.stack([np.cos(pole_angles[..., -1]), np.sin(pole_angles[..., -1])], axis=-1)
+def probe_targets(metrics: dict) -> np.ndarray:
+    """What the latent should carry: cos and sin of the pole angle at the decision's last control
+    step, (num_envs, 2). A linear probe from mu to these is logged as vae/probe_r2."""
+    angle = metrics["pole_angle"][:, -1]
+    return np.stack([np.cos(angle), np.sin(angle)], axis=-1)
 
 
 def longest_run(mask: np.ndarray) -> int:
@@ -225,11 +217,31 @@ def longest_run(mask: np.ndarray) -> int:
     return best
 
 
-def episode_success(pole_angles: np.ndarray, args: Args) -> bool:
-    """Eq. 4.13: |theta_t| <= theta_max for at least T_success consecutive control steps."""
-    return longest_run(np.abs(pole_angles) <= args.success_angle) >= args.success_steps
+def episode_success(trace: dict, args: Args) -> bool:
+    """Eq. 4.13: |theta_t| <= theta_max for at least T_success consecutive control steps.
+    `trace` holds one episode's metrics, one value per control step."""
+    return longest_run(np.abs(trace["pole_angle"]) <= args.success_angle) >= args.success_steps
 
 
+# === shared: plumbing ===
+def step_metrics(info: dict, done: np.ndarray) -> dict:
+    """{metric: (num_envs, action_repeat) values} of this step; an env whose episode just ended
+    reports them in final_info (gymnasium's same-step autoreset)."""
+    metrics = {}
+    for key in set(info) | set(info.get("final_info", {})):
+        if not key.startswith("metrics/"):
+            continue
+        values = np.array(info[key]) if key in info else np.zeros_like(info["final_info"][key])
+        if done.any():
+            values[done] = info["final_info"][key][done]
+        metrics[key[len("metrics/") :]] = values
+    return metrics
+
+
+# === end shared ===
+
+
+# === shared: vae ===
 # ------------------------------------------------------------------------------------------------
 # beta-VAE [4.1.2, Table 4.1] and its frame buffer
 # ------------------------------------------------------------------------------------------------
@@ -331,6 +343,10 @@ class FrameBuffer:
         self.obs[: self.size], self.task_reward[: self.size] = state["obs"], state["task_reward"]
 
 
+# === end shared ===
+
+
+# === shared: goal space ===
 # ------------------------------------------------------------------------------------------------
 # Goal space [4.2]: k-means over latents, goals that keep their identity across refreshes
 # ------------------------------------------------------------------------------------------------
@@ -398,6 +414,10 @@ class GoalSpace:
             setattr(self, key, value)
 
 
+# === end shared ===
+
+
+# === shared: goal selection ===
 # ------------------------------------------------------------------------------------------------
 # Competence and learning progress [4.3.3, eq. 4.5-4.6], goal selection [4.2.2]
 # ------------------------------------------------------------------------------------------------
@@ -444,6 +464,10 @@ class CompetenceTracker:
             h.extend(saved)
 
 
+# === end shared ===
+
+
+# === shared: intrinsic reward ===
 # ------------------------------------------------------------------------------------------------
 # Novelty [eq. 4.4]: mean distance to the k nearest recent latents (as in APT)
 # ------------------------------------------------------------------------------------------------
@@ -485,6 +509,10 @@ def load_rms(rms: RunningMeanStd, state: dict):
     rms.mean, rms.var, rms.count = state["mean"], state["var"], state["count"]
 
 
+# === end shared ===
+
+
+# === shared: agent ===
 # ------------------------------------------------------------------------------------------------
 # Goal-conditioned actor-critic [4.4-4.5, 4.6.2]
 # ------------------------------------------------------------------------------------------------
@@ -522,6 +550,10 @@ class Agent(nn.Module):
         return action, dist.log_prob(action).sum(1), dist.entropy().sum(1), self.critic(x)
 
 
+# === end shared ===
+
+
+# === shared: start-up checks ===
 # ------------------------------------------------------------------------------------------------
 # Start-up checks: bad input fails here, in one line, before anything is built
 # ------------------------------------------------------------------------------------------------
@@ -533,20 +565,19 @@ def validate_args(args: Args) -> Optional[str]:
         return f"--render-quality must be 'fast' or 'full', got {args.render_quality!r}"
     if args.vector_env not in ("async", "sync"):
         return f"--vector-env must be 'async' or 'sync', got {args.vector_env!r}"
-    positive = ["action_repeat", "num_envs", "total_timesteps", "latent_dim", "vae_batch_size", "vae_buffer_size",
+    positive = {"action_repeat", "num_envs", "total_timesteps", "latent_dim", "vae_batch_size", "vae_buffer_size",
                 "num_goals", "goal_refresh_every", "kmeans_sample", "kmeans_iters", "goal_horizon",
                 "competence_window", "latent_stack", "novelty_k", "novelty_memory", "num_steps", "num_minibatches",
-                "update_epochs", "hidden_size", "eval_episodes", "success_steps", "learning_rate", "vae_lr",
-                "state_decoder_std"]
-    for name in positive:
-        if getattr(args, name) <= 0:
-            return f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}"
-    non_negative = ["torch_threads", "random_steps", "vae_warmup_updates", "vae_updates_per_rollout", "checkpoint_every", "eval_every",
-                    "beta", "w1", "alpha", "w2", "beta_lp", "w_goal", "extrinsic_coef", "ent_coef", "vf_coef",
-                    "max_grad_norm", "clip_coef", "success_angle"]
-    for name in non_negative:
-        if getattr(args, name) < 0:
-            return f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}"
+                "update_epochs", "hidden_size", "eval_episodes", "learning_rate", "vae_lr", "state_decoder_std"}
+    for field in dataclasses.fields(args):
+        value = getattr(args, field.name)
+        if field.name == "seed" or isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        flag = "--" + field.name.replace("_", "-")
+        if field.name in positive and not value > 0:
+            return f"{flag} must be > 0, got {value}"
+        if not value >= 0:  # also catches NaN
+            return f"{flag} must be >= 0, got {value}"
     if not 0 < args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
         return f"--gamma must be in (0, 1] and --gae-lambda in [0, 1], got {args.gamma} and {args.gae_lambda}"
     if not 0 <= args.goal_epsilon <= 1:
@@ -574,6 +605,10 @@ def check_finite(value, term: str, step: int):
         raise NonFiniteError(f"non-finite {term} at env step {step}")
 
 
+# === end shared ===
+
+
+# === shared: training loop ===
 # ------------------------------------------------------------------------------------------------
 # Training
 # ------------------------------------------------------------------------------------------------
@@ -619,8 +654,8 @@ def main(args: Args) -> dict:
     # --- environments -------------------------------------------------------------------------
     env_kwargs = dict(obs_type=args.obs_type, action_repeat=args.action_repeat, render_quality=args.render_quality,
                       edges=args.edges)
-    envs = make_vector_env(DOMAIN, TASK, args.num_envs, args.vector_env, cartpole_metrics, **env_kwargs)
-    eval_envs = make_vector_env(DOMAIN, TASK, args.eval_episodes, "sync", cartpole_metrics, **env_kwargs)
+    envs = make_vector_env(DOMAIN, TASK, args.num_envs, args.vector_env, task_metrics, **env_kwargs)
+    eval_envs = make_vector_env(DOMAIN, TASK, args.eval_episodes, "sync", task_metrics, **env_kwargs)
     obs_shape = envs.single_observation_space.shape
     action_dim = int(np.prod(envs.single_action_space.shape))
     action_low = torch.tensor(envs.single_action_space.low, device=device)
@@ -701,7 +736,7 @@ def main(args: Args) -> dict:
         stack = start_stack(encode(obs))
         goal = goal_space.centroids[goal_space.task_goal].to(device).expand(args.eval_episodes, -1)
         returns = np.zeros(args.eval_episodes)
-        angles = [[] for _ in range(args.eval_episodes)]
+        traces = [{} for _ in range(args.eval_episodes)]  # per episode: metric -> values per control step
         frames = []
         finished = np.zeros(args.eval_episodes, dtype=bool)
         while not finished.all():
@@ -714,15 +749,15 @@ def main(args: Args) -> dict:
             else:
                 final_obs = obs
             returns += reward * ~finished
-            pole_angles = step_metrics(info, done)
-            for i in np.flatnonzero(~finished):
-                angles[i].extend(pole_angles[i])
+            for key, values in step_metrics(info, done).items():
+                for i in np.flatnonzero(~finished):
+                    traces[i].setdefault(key, []).extend(values[i])
             z = encode(final_obs)
             if record_video and not finished[0]:
                 frames.append(video_frame(final_obs[0], z[0], goal[0]))
             stack = torch.cat([stack[:, 1:], z[:, None]], dim=1)
             finished |= done
-        successes = [episode_success(np.array(a), args) for a in angles]
+        successes = [episode_success({k: np.array(v) for k, v in trace.items()}, args) for trace in traces]
         return {"episodic_return": float(returns.mean()), "success_rate": float(np.mean(successes)),
                 "returns": returns.tolist(), "frames": frames}
 
@@ -866,7 +901,7 @@ def main(args: Args) -> dict:
     step_goals = np.zeros((T, N), dtype=np.int64)
     step_lp = np.zeros((T, N), dtype=np.float32)
     task_rewards = np.zeros((T, N), dtype=np.float32)
-    step_probe_targets = np.zeros((T, N, 2), dtype=np.float32)
+    step_probe_targets = None  # (T, N, targets), sized on the first step
     dones = np.zeros((T, N), dtype=bool)
     truncations = np.zeros((T, N), dtype=bool)
     final_inputs = {}  # (t, i) -> policy input of the last state of an episode cut at the time limit
@@ -906,7 +941,10 @@ def main(args: Args) -> dict:
             z_all = encode(np.concatenate([real_next_obs, obs[done]]) if done.any() else real_next_obs)
             z_next = z_all[:N]
             next_latents[t], task_rewards[t], dones[t], truncations[t] = z_next, reward, done, truncated & ~terminated
-            step_probe_targets[t] = probe_targets(step_metrics(info, done))
+            targets = probe_targets(step_metrics(info, done))
+            if step_probe_targets is None:
+                step_probe_targets = np.zeros((T, *targets.shape), dtype=np.float32)
+            step_probe_targets[t] = targets
 
             # Goal attempts [4.3.3]: success when z' enters the goal's radius within the horizon.
             reached = ((z_next - centroids[goals]).norm(dim=1) <= radius[goals]).cpu().numpy()
@@ -1106,6 +1144,9 @@ def log_episodes(writer, info: dict, global_step: int):
         for i in np.flatnonzero(info["_episode"]):
             writer.add_scalar("charts/episodic_return", info["episode"]["r"][i], global_step)
             writer.add_scalar("charts/episodic_length", info["episode"]["l"][i], global_step)
+
+
+# === end shared ===
 
 
 if __name__ == "__main__":

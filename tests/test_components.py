@@ -50,8 +50,8 @@ def test_vae_loss_falls_on_a_fixed_batch(kind):
 
 def test_kl_term_is_scaled_by_beta():
     torch.manual_seed(0)
-    vae = gsf.StateVAE(5, 8)
-    x = torch.randn(10, 5)
+    vae = gsf.StateVAE(5, 8).double()  # double: the difference of two large losses stays exact
+    x = torch.randn(10, 5, dtype=torch.float64)
     results = {}
     for beta in (0.0, 1.0, 4.0):
         torch.manual_seed(1)  # same reparameterisation noise for each beta
@@ -180,18 +180,18 @@ def make_args(**kw):
 def test_success_rule_on_pole_angle_traces():
     args = make_args()
     hanging = np.full(1000, np.pi)
-    assert not gsf.episode_success(hanging, args)
+    assert not gsf.episode_success({'pole_angle': hanging}, args)
     swing_up = np.concatenate([np.linspace(np.pi, 0.0, 300), np.zeros(700)])
-    assert gsf.episode_success(swing_up, args)
+    assert gsf.episode_success({'pole_angle': swing_up}, args)
     # 99 consecutive upright steps, then a wobble, repeatedly: never 100 in a row
     wobble = np.tile(np.concatenate([np.zeros(99), [0.5]]), 10)
-    assert not gsf.episode_success(wobble, args)
+    assert not gsf.episode_success({'pole_angle': wobble}, args)
     exactly = np.concatenate([np.full(450, 2.0), np.full(100, -0.25), np.full(450, 2.0)])
-    assert gsf.episode_success(exactly, args)
+    assert gsf.episode_success({'pole_angle': exactly}, args)
     # the tolerance is on |theta|: negative angles count the same as positive ones
-    assert not gsf.episode_success(np.full(1000, -0.3), args)
-    assert gsf.episode_success(np.full(1000, -0.3), make_args(success_angle=0.31))
-    assert not gsf.episode_success(exactly, make_args(success_steps=101))
+    assert not gsf.episode_success({'pole_angle': np.full(1000, -0.3)}, args)
+    assert gsf.episode_success({'pole_angle': np.full(1000, -0.3)}, make_args(success_angle=0.31))
+    assert not gsf.episode_success({'pole_angle': exactly}, make_args(success_steps=101))
 
 
 def test_longest_run():

@@ -5,7 +5,7 @@ import pytest
 from dm_control import suite
 
 from common.envs import DMC_EPISODE_STEPS, DMCEnv, env_snapshots, make_vector_env, restore_env_snapshots
-from gsf_ppo_cartpole import cartpole_metrics
+from gsf_ppo_cartpole import task_metrics
 
 
 @pytest.mark.parametrize("obs_type,shape,dtype", [("pixels", (3, 64, 64), np.uint8), ("state", (5,), np.float32)])
@@ -63,8 +63,8 @@ def test_truncation_at_1000_env_steps():
     assert decisions * 2 == DMC_EPISODE_STEPS
 
 
-def test_cartpole_metrics_in_info_per_control_step():
-    env = DMCEnv("cartpole", "swingup", obs_type="state", action_repeat=2, metrics_fn=cartpole_metrics)
+def test_task_metrics_in_info_per_control_step():
+    env = DMCEnv("cartpole", "swingup", obs_type="state", action_repeat=2, metrics_fn=task_metrics)
     _, info = env.reset(seed=0)
     # Swing-up starts hanging: |angle| near pi.
     assert np.all(np.abs(info["metrics/pole_angle"]) > 3.0)
@@ -86,7 +86,7 @@ def test_fast_render_is_close_to_full_render():
 
 @pytest.mark.parametrize("kind", ["sync", "async"])
 def test_vector_env_snapshot_restores_episode_exactly(kind):
-    envs = make_vector_env("cartpole", "swingup", 2, kind, cartpole_metrics, obs_type="state")
+    envs = make_vector_env("cartpole", "swingup", 2, kind, task_metrics, obs_type="state")
     try:
         envs.reset(seed=1)
         actions = np.full((2, 1), 0.3, np.float32)
@@ -103,7 +103,7 @@ def test_vector_env_snapshot_restores_episode_exactly(kind):
 
 
 def test_vector_env_same_step_autoreset_gives_final_obs():
-    envs = make_vector_env("cartpole", "swingup", 2, "sync", cartpole_metrics, obs_type="state")
+    envs = make_vector_env("cartpole", "swingup", 2, "sync", task_metrics, obs_type="state")
     envs.reset(seed=0)
     for step in range(DMC_EPISODE_STEPS // 2):
         obs, _, _, truncated, info = envs.step(np.zeros((2, 1), np.float32))
