@@ -10,7 +10,7 @@ import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPT = os.path.join(ROOT, "gsf_ppo_cartpole.py")
+SCRIPTS = ["gsf_ppo_cartpole.py", "gsf_ppo_cheetah.py", "gsf_ppo_hopper.py"]
 
 # Small but complete: random phase, VAE warm-up, goal refreshes, PPO iterations, 2 evals, checkpoints.
 SMALL = [
@@ -28,9 +28,9 @@ OUR_KEYS = ["eval/episodic_return", "eval/success_rate", "vae/recon_loss", "vae/
             "goals/competence_mean", "goals/lp_mean", "goals/reach_rate", "goals/task_goal"]
 
 
-def run_script(tmp_path, *extra, check=True):
+def run_script(tmp_path, *extra, check=True, script="gsf_ppo_cartpole.py"):
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONWARNINGS="ignore")
-    cmd = [sys.executable, SCRIPT, "--run-dir", str(tmp_path), *SMALL, *extra]
+    cmd = [sys.executable, os.path.join(ROOT, script), "--run-dir", str(tmp_path), *SMALL, *extra]
     result = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     if check and result.returncode != 0:
         raise AssertionError(f"exit {result.returncode}\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}")
@@ -38,7 +38,7 @@ def run_script(tmp_path, *extra, check=True):
 
 
 def only_run_dir(tmp_path):
-    (run_dir,) = glob.glob(os.path.join(str(tmp_path), "cartpole-swingup__*"))
+    (run_dir,) = glob.glob(os.path.join(str(tmp_path), "*__gsf_ppo_*"))
     return run_dir
 
 
@@ -48,9 +48,11 @@ def scalars(run_dir):
     return acc
 
 
+@pytest.mark.parametrize("script", SCRIPTS)
 @pytest.mark.parametrize("obs_type", ["state", "pixels"])
-def test_smoke_run_writes_the_logging_keys(tmp_path, obs_type):
-    result = run_script(tmp_path, "--obs-type", obs_type, "--vector-env", "async" if obs_type == "state" else "sync")
+def test_smoke_run_writes_the_logging_keys(tmp_path, script, obs_type):
+    result = run_script(tmp_path, "--obs-type", obs_type, "--vector-env", "async" if obs_type == "state" else "sync",
+                        script=script)
     run_dir = only_run_dir(tmp_path)
     acc = scalars(run_dir)
     tags = set(acc.Tags()["scalars"])
@@ -60,7 +62,7 @@ def test_smoke_run_writes_the_logging_keys(tmp_path, obs_type):
     if obs_type == "pixels":
         assert {"vae/reconstructions", "goals/decoded_centroids"} <= set(acc.Tags()["images"])
     evals = json.load(open(os.path.join(run_dir, "eval_history.json")))["evals"]
-    assert [e["step"] for e in evals] == [2032, 4080] or len(evals) >= 2
+    assert [e["step"] for e in evals] == [3048, 4072]
     for e in evals:
         assert 0 <= e["episodic_return"] <= 1000 and 0 <= e["success_rate"] <= 1
     assert os.path.isfile(os.path.join(run_dir, "last.ckpt"))
@@ -82,10 +84,11 @@ def test_checkpoint_loads_and_resumes(tmp_path):
     assert summary["global_step"] >= 6000
 
 
-def test_same_seed_gives_identical_eval_returns(tmp_path):
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_same_seed_gives_identical_eval_returns(tmp_path, script):
     returns = []
     for name in ("a", "b"):
-        run_script(tmp_path / name, "--obs-type", "state", "--vector-env", "async", "--seed", "3")
+        run_script(tmp_path / name, "--obs-type", "state", "--vector-env", "async", "--seed", "3", script=script)
         evals = json.load(open(os.path.join(only_run_dir(tmp_path / name), "eval_history.json")))["evals"]
         returns.append([e["returns"] for e in evals])
     assert returns[0] == returns[1]
@@ -114,7 +117,7 @@ def test_bad_input_fails_at_start_with_one_line(tmp_path, flags, message):
 
 def test_missing_gl_backend_says_what_to_do(tmp_path):
     env = dict(os.environ, MUJOCO_GL="nosuchbackend")
-    cmd = [sys.executable, SCRIPT, "--run-dir", str(tmp_path), *SMALL]
+    cmd = [sys.executable, os.path.join(ROOT, "gsf_ppo_cartpole.py"), "--run-dir", str(tmp_path), *SMALL]
     result = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
     assert result.returncode == 2
     assert "no working OpenGL backend" in result.stderr and "--obs-type state" in result.stderr
