@@ -78,6 +78,8 @@ class Args:
     """env steps between checkpoints in runs/<run>/last.ckpt (0: only at the end or on Ctrl-C)"""
     run_dir: str = "runs"
     """parent folder of the run folders"""
+    eval_only: bool = False
+    """load --resume PATH, run one evaluation (with --capture-video: write its mp4) and exit"""
 
     # --- environment [4.1.1, 4.6.3] ---
     obs_type: str = "pixels"
@@ -590,6 +592,8 @@ def validate_args(args: Args) -> Optional[str]:
     if args.num_goals > random_frames:
         return (f"--num-goals {args.num_goals} is larger than the {random_frames} frames available to the first "
                 f"k-means (min of --random-steps/--action-repeat, --vae-buffer-size, --kmeans-sample)")
+    if args.eval_only and args.resume is None:
+        return "--eval-only needs --resume PATH of a checkpoint to evaluate"
     if args.resume is not None and not os.path.isfile(args.resume):
         return f"--resume {args.resume}: no such file"
     return None
@@ -792,8 +796,33 @@ def main(args: Args) -> dict:
         eval_history = checkpoint["eval_history"]
         # Events at the checkpoint's own step were written before it was saved: keep them.
         writer_purge_step = global_step + 1
-    writer = make_writer(run_path, args, purge_step=writer_purge_step)
+    # An eval-only pass logs beside the run, never into the training curves it reads.
+    writer = make_writer(os.path.join(run_path, "eval_only") if args.eval_only else run_path, args,
+                         purge_step=None if args.eval_only else writer_purge_step)
     progress = ProgressLine(args.total_timesteps, start_step=global_step)
+
+    def run_evaluation():
+        nonlocal eval_index
+        result = evaluate(eval_index, args.capture_video)
+        eval_index += 1
+        writer.add_scalar("eval/episodic_return", result["episodic_return"], global_step)
+        writer.add_scalar("eval/success_rate", result["success_rate"], global_step)
+        writer.add_scalar("eval/task_goal", goal_space.task_goal, global_step)
+        eval_history.append({"step": global_step, "episodic_return": result["episodic_return"],
+                             "success_rate": result["success_rate"], "returns": result["returns"],
+                             "task_goal": goal_space.task_goal})
+        progress.set_eval(result["episodic_return"], result["success_rate"])
+        if result["frames"]:
+            path = write_mp4(os.path.join(run_path, "videos", f"eval_{global_step:08d}.mp4"), result["frames"])
+            writer.add_text("eval/video", path, global_step)
+
+    if args.eval_only:
+        run_evaluation()
+        print(json.dumps(eval_history[-1]), flush=True)
+        writer.close()
+        envs.close()
+        eval_envs.close()
+        return eval_history[-1]
 
     # --- random exploration phase [Table 4.5] and VAE warm-up ---------------------------------
     if checkpoint is None:
@@ -873,21 +902,6 @@ def main(args: Args) -> dict:
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
-
-    def run_evaluation():
-        nonlocal eval_index
-        result = evaluate(eval_index, args.capture_video)
-        eval_index += 1
-        writer.add_scalar("eval/episodic_return", result["episodic_return"], global_step)
-        writer.add_scalar("eval/success_rate", result["success_rate"], global_step)
-        writer.add_scalar("eval/task_goal", goal_space.task_goal, global_step)
-        eval_history.append({"step": global_step, "episodic_return": result["episodic_return"],
-                             "success_rate": result["success_rate"], "returns": result["returns"],
-                             "task_goal": goal_space.task_goal})
-        progress.set_eval(result["episodic_return"], result["success_rate"])
-        if result["frames"]:
-            path = write_mp4(os.path.join(run_path, "videos", f"eval_{global_step:08d}.mp4"), result["frames"])
-            writer.add_text("eval/video", path, global_step)
 
     progress_time = [time.time()]
 

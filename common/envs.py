@@ -20,6 +20,9 @@ from typing import Callable
 import gymnasium as gym
 import numpy as np
 
+# Headless software rendering by default; a user's own MUJOCO_GL (osmesa, glfw) wins.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 MetricsFn = Callable[[object], dict]
 
 # Episodes of every DMC task we use are 1000 control steps long.
@@ -38,7 +41,6 @@ def check_gl_backend() -> None:
     import subprocess
     import sys
 
-    os.environ.setdefault("MUJOCO_GL", "egl")
     code = (
         "from dm_control import suite\n"
         "e = suite.load('cartpole', 'swingup')\n"

@@ -83,6 +83,17 @@ def test_checkpoint_loads_and_resumes(tmp_path):
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["global_step"] >= 6000
 
+    # --eval-only: load the checkpoint, evaluate once, write the video, train nothing.
+    ckpt = os.path.join(run_dir, "last.ckpt")
+    before = os.path.getmtime(ckpt)
+    result = run_script(tmp_path, "--obs-type", "state", "--vector-env", "sync", "--eval-only", "--capture-video",
+                        "--resume", ckpt)
+    evaluation = json.loads(result.stdout.strip().splitlines()[-1])
+    assert evaluation["step"] == summary["global_step"] and len(evaluation["returns"]) == 2
+    videos = glob.glob(os.path.join(run_dir, "videos", "*.mp4"))
+    assert videos and os.path.getsize(videos[0]) > 10_000
+    assert os.path.getmtime(ckpt) == before, "eval-only must not touch the checkpoint"
+
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_same_seed_gives_identical_eval_returns(tmp_path, script):
@@ -102,6 +113,9 @@ BAD_INPUT = [
     (["--num-goals", "5000"], "--num-goals 5000 is larger than"),
     (["--num-minibatches", "5"], "does not divide into --num-minibatches 5"),
     (["--resume", "/nonexistent/x.ckpt"], "no such file"),
+    (["--eval-only"], "--eval-only needs --resume"),
+    (["--gamma", "1.5"], "--gamma must be in (0, 1]"),
+    (["--beta", "-1"], "--beta must be >= 0"),
 ]
 
 
