@@ -1162,4 +1162,9 @@ def log_episodes(writer, info: dict, global_step: int):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    try:
+        main(tyro.cli(Args))
+    except NonFiniteError as exc:
+        # Checkpoints are written only after these checks pass, so the last one on disk is good.
+        print(f"error: {exc}; stopped, the last good checkpoint is kept", file=sys.stderr)
+        sys.exit(3)

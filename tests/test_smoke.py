@@ -18,6 +18,8 @@ SMALL = [
     "--num-steps", "64", "--num-minibatches", "4", "--update-epochs", "2", "--eval-every", "2000",
     "--eval-episodes", "2", "--goal-refresh-every", "1000", "--checkpoint-every", "1000", "--num-goals", "8",
     "--kmeans-sample", "256", "--vae-updates-per-rollout", "2", "--competence-window", "2",
+    # one torch thread: the env workers need the other core (measured: 2 threads here thrash)
+    "--torch-threads", "1",
 ]
 
 CLEANRL_KEYS = ["charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate",
