@@ -38,7 +38,7 @@ class ProgressLine:
 
     def update(self, step: int) -> str:
         sps = self.steps_per_second(step)
-        eta = (self.total_steps - step) / sps if sps > 0 else float("inf")
+        eta = max(0, self.total_steps - step) / sps if sps > 0 else float("inf")
         line = (
             f"step {step:>9,}/{self.total_steps:,} | {sps:6.0f} steps/s | "
             f"ETA {_format_seconds(eta)} | {self.last_eval}"
