@@ -49,7 +49,7 @@ from common.envs import (
     make_vector_env,
     restore_env_snapshots,
 )
-from common.logging import ProgressLine, make_writer
+from common.logging import PhaseTimer, ProgressLine, make_writer
 from common.video import upscale, write_mp4
 
 DOMAIN, TASK = "hopper", "hop"
@@ -333,12 +333,14 @@ class FrameBuffer:
         return rng.integers(0, self.size, size=n)
 
     def state_dict(self):
-        return {"obs": self.obs[: self.size].copy(), "task_reward": self.task_reward[: self.size].copy(),
-                "size": self.size, "pos": self.pos}
+        # Tensors that share the arrays' memory: torch.save writes them without a copy (a pickled
+        # 1.2 GB numpy buffer peaked at 12 GB resident). Valid until the next add(); saved at once.
+        return {"obs": torch.from_numpy(self.obs[: self.size]),
+                "task_reward": torch.from_numpy(self.task_reward[: self.size]), "size": self.size, "pos": self.pos}
 
     def load_state_dict(self, state):
         self.size, self.pos = state["size"], state["pos"]
-        self.obs[: self.size], self.task_reward[: self.size] = state["obs"], state["task_reward"]
+        self.obs[: self.size], self.task_reward[: self.size] = np.asarray(state["obs"]), np.asarray(state["task_reward"])
 
 
 # === end shared ===
@@ -918,6 +920,9 @@ def main(args: Args) -> dict:
     batch_size = T * N
     minibatch_size = batch_size // args.num_minibatches
     num_iterations_total = max(1, (args.total_timesteps - args.random_steps) // (batch_size * args.action_repeat))
+    # Where the loop's time goes (time/<phase> in TensorBoard, benchmarks/throughput.py's table).
+    timer = PhaseTimer()
+    loop_start_time, loop_start_step = time.perf_counter(), global_step
 
     # --- the main loop: rollout -> intrinsic reward -> GAE -> PPO update -> VAE -> goals -> eval --
     while global_step < args.total_timesteps and not stop_requested:
@@ -933,14 +938,15 @@ def main(args: Args) -> dict:
 
         for t in range(T):
             global_step += N * args.action_repeat
-            x = policy_input(latent_stack, centroids[goals])
-            with torch.no_grad():
+            with timer("policy"), torch.no_grad():
+                x = policy_input(latent_stack, centroids[goals])
                 action, logprob, _, value = agent.get_action_and_value(x)
             inputs[t], actions[t], logprobs[t], values[t] = x, action, logprob, value.flatten()
             step_goals[t] = goals
             step_lp[t] = competence.all_lp()[goals]
 
-            obs, reward, terminated, truncated, info = envs.step(action.cpu().numpy())
+            with timer("env"):
+                obs, reward, terminated, truncated, info = envs.step(action.cpu().numpy())
             done = terminated | truncated
             real_next_obs = np.stack([info["final_obs"][i] if done[i] else obs[i] for i in range(N)]) if done.any() else obs
             check_finite(real_next_obs, "observation", global_step)
@@ -948,7 +954,8 @@ def main(args: Args) -> dict:
                 obs_rms.update(real_next_obs)
             buffer.add(real_next_obs, reward)
             # One batched encode: the frames the actions led to, plus first frames of new episodes.
-            z_all = encode(np.concatenate([real_next_obs, obs[done]]) if done.any() else real_next_obs)
+            with timer("encode"):
+                z_all = encode(np.concatenate([real_next_obs, obs[done]]) if done.any() else real_next_obs)
             z_next = z_all[:N]
             next_latents[t], task_rewards[t], dones[t], truncations[t] = z_next, reward, done, truncated & ~terminated
             targets = probe_targets(step_metrics(info, done))
@@ -976,8 +983,9 @@ def main(args: Args) -> dict:
 
         # --- intrinsic reward, eq. 4.9, computed once per rollout in batch ----------------------
         z_flat = next_latents.reshape(-1, args.latent_dim)
-        novelty = novelty_memory.novelty(z_flat.cpu()).numpy().reshape(T, N)
-        novelty_memory.add(z_flat.cpu())
+        with timer("novelty"):
+            novelty = novelty_memory.novelty(z_flat.cpu()).numpy().reshape(T, N)
+            novelty_memory.add(z_flat.cpu())
         goal_distance = (next_latents - centroids[torch.as_tensor(step_goals, device=device)]).norm(dim=2).cpu().numpy()
         novelty_rms.update(novelty.ravel())
         distance_rms.update(goal_distance.ravel())
@@ -997,7 +1005,7 @@ def main(args: Args) -> dict:
         latent_rms.update(z_flat.cpu().numpy())
 
         # --- GAE; a time-limit cut bootstraps from V(last state), it is not an end -------------
-        with torch.no_grad():
+        with timer("ppo_update"), torch.no_grad():
             for (t, i), x_final in final_inputs.items():
                 rewards[t, i] += args.gamma * agent.get_value(x_final).item()
             next_value = agent.get_value(policy_input(latent_stack, centroids[goals])).flatten()
@@ -1012,80 +1020,89 @@ def main(args: Args) -> dict:
             returns = advantages + values
 
         # --- clipped PPO update [2.6] -----------------------------------------------------------
-        b_inputs, b_actions = inputs.reshape(batch_size, -1), actions.reshape(batch_size, -1)
-        b_logprobs, b_advantages = logprobs.reshape(-1), advantages.reshape(-1)
-        b_returns, b_values = returns.reshape(-1), values.reshape(-1)
-        clipfracs = []
-        for epoch in range(args.update_epochs):
-            order = torch.randperm(batch_size, device=device)
-            for start in range(0, batch_size, minibatch_size):
-                mb = order[start : start + minibatch_size]
-                _, new_logprob, entropy, new_value = agent.get_action_and_value(b_inputs[mb], b_actions[mb])
-                log_ratio = new_logprob - b_logprobs[mb]
-                ratio = log_ratio.exp()
-                with torch.no_grad():
-                    approx_kl = ((ratio - 1) - log_ratio).mean()
-                    clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
-                mb_adv = b_advantages[mb]
-                if args.norm_adv:
-                    mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-                pg_loss = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
-                new_value = new_value.flatten()
-                if args.clip_vloss:
-                    v_clipped = b_values[mb] + (new_value - b_values[mb]).clamp(-args.clip_coef, args.clip_coef)
-                    v_loss = 0.5 * torch.max((new_value - b_returns[mb]) ** 2, (v_clipped - b_returns[mb]) ** 2).mean()
-                else:
-                    v_loss = 0.5 * ((new_value - b_returns[mb]) ** 2).mean()
-                entropy_loss = entropy.mean()
-                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
-                check_finite(loss, "PPO loss", global_step)
-                optimizer.zero_grad()
-                loss.backward()
-                grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                check_finite(grad_norm, "PPO gradient", global_step)
-                optimizer.step()
+        with timer("ppo_update"):
+            b_inputs, b_actions = inputs.reshape(batch_size, -1), actions.reshape(batch_size, -1)
+            b_logprobs, b_advantages = logprobs.reshape(-1), advantages.reshape(-1)
+            b_returns, b_values = returns.reshape(-1), values.reshape(-1)
+            clipfracs = []
+            for epoch in range(args.update_epochs):
+                order = torch.randperm(batch_size, device=device)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = order[start : start + minibatch_size]
+                    _, new_logprob, entropy, new_value = agent.get_action_and_value(b_inputs[mb], b_actions[mb])
+                    log_ratio = new_logprob - b_logprobs[mb]
+                    ratio = log_ratio.exp()
+                    with torch.no_grad():
+                        approx_kl = ((ratio - 1) - log_ratio).mean()
+                        clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
+                    mb_adv = b_advantages[mb]
+                    if args.norm_adv:
+                        mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                    pg_loss = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+                    new_value = new_value.flatten()
+                    if args.clip_vloss:
+                        v_clipped = b_values[mb] + (new_value - b_values[mb]).clamp(-args.clip_coef, args.clip_coef)
+                        v_loss = 0.5 * torch.max((new_value - b_returns[mb]) ** 2, (v_clipped - b_returns[mb]) ** 2).mean()
+                    else:
+                        v_loss = 0.5 * ((new_value - b_returns[mb]) ** 2).mean()
+                    entropy_loss = entropy.mean()
+                    loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+                    check_finite(loss, "PPO loss", global_step)
+                    optimizer.zero_grad()
+                    loss.backward()
+                    grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    check_finite(grad_norm, "PPO gradient", global_step)
+                    optimizer.step()
 
         # --- VAE keeps learning online from the frame buffer [4.1.2] --------------------------
-        recon, kl = train_vae(args.vae_updates_per_rollout)
+        with timer("vae_update"):
+            recon, kl = train_vae(args.vae_updates_per_rollout)
         if global_step - last_refresh_step >= args.goal_refresh_every:
-            refresh_goals()
+            with timer("goal_refresh"):
+                refresh_goals()
+                log_goal_images(writer, vae, goal_space, buffer, rng, args, vae_input, global_step)
             last_refresh_step = global_step
-            log_goal_images(writer, vae, goal_space, buffer, rng, args, vae_input, global_step)
 
         # --- logging (CleanRL's keys first) ----------------------------------------------------
-        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
-        var_y = np.var(y_true)
-        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
-        sps = progress.steps_per_second(global_step)
-        scalars = {
-            "charts/learning_rate": optimizer.param_groups[0]["lr"], "charts/SPS": sps,
-            "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
-            "losses/entropy": entropy_loss.item(), "losses/approx_kl": approx_kl.item(),
-            "losses/clipfrac": float(np.mean(clipfracs)), "losses/explained_variance": explained_var,
-            "vae/recon_loss": recon, "vae/kl": kl,
-            "vae/probe_r2": linear_probe_r2(next_latents.cpu(), step_probe_targets),
-            "intrinsic/novelty": float(novelty_term.mean()), "intrinsic/learning_progress": float(step_lp.mean()),
-            "intrinsic/goal_term": float(goal_term.mean()),
-            "reward/extrinsic": float(task_rewards.mean()), "reward/total": float(total_reward.mean()),
-            "goals/competence_mean": float(competence.all_competence().mean()),
-            "goals/lp_mean": float(competence.all_lp().mean()),
-            "goals/reach_rate": reached_count / max(attempts, 1), "goals/task_goal": goal_space.task_goal,
-        }
-        for key, value in scalars.items():
-            writer.add_scalar(key, value, global_step)
+        with timer("logging"):
+            y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+            var_y = np.var(y_true)
+            explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+            sps = progress.steps_per_second(global_step)
+            scalars = {
+                "charts/learning_rate": optimizer.param_groups[0]["lr"], "charts/SPS": sps,
+                "losses/value_loss": v_loss.item(), "losses/policy_loss": pg_loss.item(),
+                "losses/entropy": entropy_loss.item(), "losses/approx_kl": approx_kl.item(),
+                "losses/clipfrac": float(np.mean(clipfracs)), "losses/explained_variance": explained_var,
+                "vae/recon_loss": recon, "vae/kl": kl,
+                "vae/probe_r2": linear_probe_r2(next_latents.cpu(), step_probe_targets),
+                "intrinsic/novelty": float(novelty_term.mean()), "intrinsic/learning_progress": float(step_lp.mean()),
+                "intrinsic/goal_term": float(goal_term.mean()),
+                "reward/extrinsic": float(task_rewards.mean()), "reward/total": float(total_reward.mean()),
+                "goals/competence_mean": float(competence.all_competence().mean()),
+                "goals/lp_mean": float(competence.all_lp().mean()),
+                "goals/reach_rate": reached_count / max(attempts, 1), "goals/task_goal": goal_space.task_goal,
+            }
+            loop_seconds = time.perf_counter() - loop_start_time
+            scalars.update({f"time/{phase}": share for phase, share in timer.shares(loop_seconds).items()})
+            for key, value in scalars.items():
+                writer.add_scalar(key, value, global_step)
 
         # --- evaluation ------------------------------------------------------------------------
         if next_eval_step is not None and global_step >= next_eval_step:
-            run_evaluation()
+            with timer("eval"):
+                run_evaluation()
             next_eval_step += args.eval_every
         if next_checkpoint_step is not None and global_step >= next_checkpoint_step:
-            save(checkpoint_path)
+            with timer("checkpoint"):
+                save(checkpoint_path)
             next_checkpoint_step += args.checkpoint_every
         if time.time() - progress_time[0] > 5 or global_step >= args.total_timesteps:
             progress.update(global_step)
             progress_time[0] = time.time()
 
     # --- end of training ------------------------------------------------------------------------
+    loop_seconds = time.perf_counter() - loop_start_time
     interrupted = bool(stop_requested)
     if not interrupted and (not eval_history or eval_history[-1]["step"] != global_step):
         run_evaluation()
@@ -1095,6 +1112,9 @@ def main(args: Args) -> dict:
     if args.save_model and not interrupted:
         save(os.path.join(run_path, "final.ckpt"))
     summary = summarise(eval_history, global_step, progress)
+    # The loop after the random phase and VAE warm-up, with its time per phase (the benchmark's).
+    summary["loop"] = {"steps": global_step - loop_start_step, "seconds": round(loop_seconds, 3),
+                       "phase_seconds": {phase: round(sec, 3) for phase, sec in timer.seconds.items()}}
     with open(os.path.join(run_path, "eval_history.json"), "w") as f:
         json.dump({"args": dataclasses.asdict(args), "evals": eval_history, "summary": summary}, f, indent=1)
     writer.close()

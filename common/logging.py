@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
+from collections import defaultdict
+from contextlib import contextmanager
 
 from torch.utils.tensorboard import SummaryWriter
 
@@ -47,6 +49,31 @@ class ProgressLine:
         end = "\r" if self.stream.isatty() else "\n"
         print(line, end=end, file=self.stream, flush=True)
         return line
+
+
+class PhaseTimer:
+    """Wall-clock seconds spent in each named phase of the training loop.
+
+    `with timer("env"): ...` adds the block's duration to `timer.seconds["env"]`. The training
+    loop logs the shares as `time/<phase>` and returns them; benchmarks/throughput.py prints them.
+    """
+
+    def __init__(self):
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    @contextmanager
+    def __call__(self, phase: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[phase] += time.perf_counter() - start
+
+    def shares(self, total_seconds: float) -> dict[str, float]:
+        """Each phase's fraction of `total_seconds`, plus "other" for the time no phase claimed."""
+        shares = {phase: s / max(total_seconds, 1e-9) for phase, s in self.seconds.items()}
+        shares["other"] = max(0.0, 1.0 - sum(shares.values()))
+        return shares
 
 
 def _format_seconds(seconds: float) -> str:
