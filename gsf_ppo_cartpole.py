@@ -50,6 +50,7 @@ from common.envs import (
     restore_env_snapshots,
 )
 from common.logging import PhaseTimer, ProgressLine, make_writer
+from common.pictures import YELLOW, grid, label_above, label_below, save_png, scatter_map
 from common.video import upscale, write_mp4
 
 DOMAIN, TASK = "cartpole", "swingup"
@@ -724,13 +725,16 @@ def main(args: Args) -> dict:
             recon_sum, kl_sum = recon_sum + recon.item(), kl_sum + kl.item()
         return recon_sum / max(num_updates, 1), kl_sum / max(num_updates, 1)
 
-    def refresh_goals():
+    def refresh_goals() -> torch.Tensor:
         """Re-encode a sample of the buffer and re-run k-means warm-started (SPEC sec. 3)."""
         idx = buffer.sample_indices(min(args.kmeans_sample, buffer.size), rng)
         latents = encode(buffer.obs[idx]).cpu()
-        labels = goal_space.refresh(latents, torch.as_tensor(buffer.task_reward[idx]), args.kmeans_iters,
-                                    kmeans_generator)
-        return idx, labels
+        goal_space.refresh(latents, torch.as_tensor(buffer.task_reward[idx]), args.kmeans_iters, kmeans_generator)
+        return latents
+
+    def draw_goal_space(latents: torch.Tensor, image_dir: str):
+        frames = vae_input(buffer.obs[buffer.sample_indices(8, rng)])
+        log_goal_images(writer, vae, goal_space, competence, latents, frames, args, global_step, image_dir)
 
     def start_stack(z: torch.Tensor) -> torch.Tensor:
         return z[:, None, :].repeat(1, args.latent_stack, 1)
@@ -775,7 +779,8 @@ def main(args: Args) -> dict:
         tiles = [obs[:3].transpose(1, 2, 0)]
         for latent in (z, goal):
             tiles.append((vae.decode(latent[None])[0, :3].permute(1, 2, 0).cpu().numpy() * 255).astype(np.uint8))
-        return upscale(np.concatenate(tiles, axis=1), 4)
+        return label_above(upscale(np.concatenate(tiles, axis=1), 4),
+                           f"frame | VAE reconstruction | decoded goal {goal_space.task_goal} (task goal)")
 
     # --- state carried between rollouts (all of it goes into checkpoints) --------------------
     global_step, iteration, eval_index = 0, 0, 0
@@ -819,6 +824,9 @@ def main(args: Args) -> dict:
             writer.add_text("eval/video", path, global_step)
 
     if args.eval_only:
+        # The goal-space pictures of the loaded checkpoint, then one evaluation (its video with --capture-video).
+        idx = buffer.sample_indices(min(args.kmeans_sample, buffer.size), rng)
+        draw_goal_space(encode(buffer.obs[idx]).cpu(), os.path.join(run_path, "eval_only", "images"))
         run_evaluation()
         print(json.dumps(eval_history[-1]), flush=True)
         writer.close()
@@ -844,7 +852,7 @@ def main(args: Args) -> dict:
         recon, kl = train_vae(args.vae_warmup_updates)
         writer.add_scalar("vae/recon_loss", recon, global_step)
         writer.add_scalar("vae/kl", kl, global_step)
-        refresh_goals()
+        draw_goal_space(refresh_goals(), os.path.join(run_path, "images"))
         last_refresh_step = global_step
         z = encode(obs)
         latent_rms.update(z.cpu().numpy())
@@ -1063,8 +1071,7 @@ def main(args: Args) -> dict:
             recon, kl = train_vae(args.vae_updates_per_rollout)
         if global_step - last_refresh_step >= args.goal_refresh_every:
             with timer("goal_refresh"):
-                refresh_goals()
-                log_goal_images(writer, vae, goal_space, buffer, rng, args, vae_input, global_step)
+                draw_goal_space(refresh_goals(), os.path.join(run_path, "images"))
             last_refresh_step = global_step
 
         # --- logging (CleanRL's keys first) ----------------------------------------------------
@@ -1161,15 +1168,41 @@ def summarise(eval_history: list, global_step: int, progress: ProgressLine) -> d
 
 
 @torch.no_grad()
-def log_goal_images(writer, vae, goal_space: GoalSpace, buffer: FrameBuffer, rng, args: Args, vae_input, step: int):
-    """Input vs reconstruction (top row / bottom row) and the decoded goal centroids (pixels only)."""
-    if args.obs_type != "pixels":
-        return
-    frames = vae_input(buffer.obs[buffer.sample_indices(8, rng)])
-    recon = vae.decode(vae.encode(frames)[0])
-    writer.add_images("vae/reconstructions", torch.cat([frames, recon])[:, :3].cpu(), step)
+def log_goal_images(writer, vae, goal_space: GoalSpace, competence: CompetenceTracker, latents: torch.Tensor,
+                    frames: torch.Tensor, args: Args, step: int, image_dir: str):
+    """The goal space at a refresh, in TensorBoard and as PNGs in `image_dir` [4.2]:
+    input frames over their reconstructions; each goal centroid decoded, with its competence C and
+    learning progress LP (eq. 4.5), the task goal outlined; a PCA map of the latent sample coloured
+    by nearest goal, the task goal ringed. The first two need pixels; the map is drawn for both."""
     device = next(vae.parameters()).device
-    writer.add_images("goals/decoded_centroids", vae.decode(goal_space.centroids.to(device))[:, :3].cpu(), step)
+    task_goal = goal_space.task_goal
+    pictures = {}
+    if args.obs_type == "pixels":
+        def to_rgb(x):
+            return (x[:, :3].permute(0, 2, 3, 1).cpu().numpy() * 255).astype(np.uint8)
+
+        recon = vae.decode(vae.encode(frames)[0])
+        tiles = [upscale(tile, 2) for tile in np.concatenate([to_rgb(frames), to_rgb(recon)])]
+        pictures["vae/reconstructions"] = label_above(grid(tiles, len(frames)),
+                                                      f"step {step:,}: frames (top), VAE reconstructions (bottom)")
+        c, lp = competence.all_competence(), competence.all_lp()
+        tiles = [label_below(upscale(tile, 2), [f"goal {j}" + (" task" if j == task_goal else ""),
+                                                f"C {c[j]:.2f} LP {lp[j]:.2f}"],
+                             outline=YELLOW if j == task_goal else None)
+                 for j, tile in enumerate(to_rgb(vae.decode(goal_space.centroids.to(device))))]
+        pictures["goals/decoded_centroids"] = label_above(grid(tiles, int(np.ceil(np.sqrt(len(tiles))))),
+                                                          f"step {step:,}: decoded goals")
+    # PCA with torch: the 2 directions of largest variance of the latent sample.
+    mean = latents.mean(0)
+    _, singular_values, v = torch.linalg.svd(latents - mean, full_matrices=False)
+    explained = float((singular_values[:2] ** 2).sum() / (singular_values**2).sum().clamp_min(1e-12))
+    labels = torch.cdist(latents, goal_space.centroids).argmin(1)
+    pictures["goals/latent_map"] = scatter_map(
+        ((latents - mean) @ v[:2].T).numpy(), labels.numpy(), ((goal_space.centroids - mean) @ v[:2].T).numpy(),
+        task_goal, title=f"step {step:,}: latent PCA ({100 * explained:.0f}% var), ring: task goal {task_goal}")
+    for tag, image in pictures.items():
+        writer.add_image(tag, image, step, dataformats="HWC")
+        save_png(os.path.join(image_dir, f"{tag.split('/')[1]}_{step:08d}.png"), image)
 
 
 def log_episodes(writer, info: dict, global_step: int):

@@ -61,14 +61,34 @@ def test_smoke_run_writes_the_logging_keys(tmp_path, script, obs_type):
     missing = [k for k in CLEANRL_KEYS + OUR_KEYS if k not in tags]
     assert not missing, f"missing TensorBoard keys: {missing}"
     assert "hyperparameters/text_summary" in acc.Tags()["tensors"]
+    pictures = ["latent_map"] + (["reconstructions", "decoded_centroids"] if obs_type == "pixels" else [])
+    assert {"goals/latent_map"} <= set(acc.Tags()["images"])
     if obs_type == "pixels":
         assert {"vae/reconstructions", "goals/decoded_centroids"} <= set(acc.Tags()["images"])
+    check_pictures(os.path.join(run_dir, "images"), pictures, refreshes=4)
     evals = json.load(open(os.path.join(run_dir, "eval_history.json")))["evals"]
     assert [e["step"] for e in evals] == [3048, 4072]
     for e in evals:
         assert 0 <= e["episodic_return"] <= 1000 and 0 <= e["success_rate"] <= 1
     assert os.path.isfile(os.path.join(run_dir, "last.ckpt"))
     assert "steps/s" in result.stdout and "ETA" in result.stdout
+
+
+# Smallest size of each picture (height, width) with SMALL's 8 goals and 8 reconstructed frames.
+PICTURE_MIN_SHAPE = {"reconstructions": (250, 1000), "decoded_centroids": (400, 380), "latent_map": (370, 360)}
+
+
+def check_pictures(image_dir, names, refreshes):
+    """One PNG per goal refresh and picture, of the expected size and not blank."""
+    import cv2
+
+    for name in names:
+        paths = sorted(glob.glob(os.path.join(image_dir, f"{name}_*.png")))
+        assert len(paths) == refreshes, (name, paths)
+        image = cv2.imread(paths[-1])
+        min_h, min_w = PICTURE_MIN_SHAPE[name]
+        assert image.shape[0] >= min_h and image.shape[1] >= min_w and image.shape[2] == 3, (name, image.shape)
+        assert image.std() > 10, f"{name} looks blank (pixel std {image.std():.1f})"
 
 
 def test_checkpoint_loads_and_resumes(tmp_path):
@@ -94,7 +114,33 @@ def test_checkpoint_loads_and_resumes(tmp_path):
     assert evaluation["step"] == summary["global_step"] and len(evaluation["returns"]) == 2
     videos = glob.glob(os.path.join(run_dir, "videos", "*.mp4"))
     assert videos and os.path.getsize(videos[0]) > 10_000
+    check_pictures(os.path.join(run_dir, "eval_only", "images"), ["latent_map"], refreshes=1)
     assert os.path.getmtime(ckpt) == before, "eval-only must not touch the checkpoint"
+
+
+def test_pixel_eval_only_writes_a_video_of_frame_reconstruction_and_goal(tmp_path):
+    import cv2
+
+    run_script(tmp_path, "--obs-type", "pixels", "--vector-env", "sync", "--total-timesteps", "2000",
+               "--eval-every", "0")
+    run_dir = only_run_dir(tmp_path)
+    run_script(tmp_path, "--obs-type", "pixels", "--vector-env", "sync", "--eval-only", "--capture-video",
+               "--resume", os.path.join(run_dir, "last.ckpt"))
+    (video,) = glob.glob(os.path.join(run_dir, "videos", "*.mp4"))
+    capture = cv2.VideoCapture(video)
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame)
+    assert len(frames) == 500, "one eval episode: 1000 control steps at action repeat 2"
+    # A title strip over three 256x256 panels: frame | reconstruction | decoded goal.
+    assert frames[0].shape[1] == 3 * 256 and frames[0].shape[0] >= 256
+    panels = frames[len(frames) // 2][-256:].reshape(256, 3, 256, 3).transpose(1, 0, 2, 3)
+    assert all(panel.std() > 5 for panel in panels), [float(panel.std()) for panel in panels]
+    check_pictures(os.path.join(run_dir, "eval_only", "images"), ["reconstructions", "decoded_centroids", "latent_map"],
+                   refreshes=1)
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
