@@ -113,8 +113,8 @@ class Args:
     """env steps of uniform random actions before learning starts [Table 4.5 random exploration]"""
     vae_warmup_updates: int = 1_000
     """VAE updates on the random-phase frames before PPO starts"""
-    vae_updates_per_rollout: int = 8
-    """VAE updates after each PPO rollout"""
+    vae_updates_per_rollout: int = 2
+    """VAE updates after each PPO rollout (8 cost 21% of the loop's time, 2 cost 7%: benchmarks/throughput.py)"""
     state_decoder_std: float = 0.1
     """std of the state VAE's Gaussian decoder (1.0 collapses the latent at beta 4: KL 0.000)"""
 
@@ -165,8 +165,8 @@ class Args:
     """discount factor [4.6.3]"""
     gae_lambda: float = 0.95
     """lambda of generalised advantage estimation"""
-    num_minibatches: int = 16
-    """minibatches per epoch (rollout 4x256 / 16 = 64 per minibatch)"""
+    num_minibatches: int = 4
+    """minibatches per epoch (rollout 4x256 / 4 = 256 per minibatch; 16 of 64 made the update 2.7x slower)"""
     update_epochs: int = 10
     """epochs over each rollout (thesis Table 4.3: 50-100)"""
     norm_adv: bool = True

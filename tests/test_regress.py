@@ -1,0 +1,82 @@
+"""The recorded smoke tier: every script still reproduces its recorded returns, and the check
+bites: a copy of a script with a planted bug fails it, an untouched copy passes."""
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPTS = ["gsf_ppo_cartpole.py", "gsf_ppo_cheetah.py", "gsf_ppo_hopper.py"]
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+
+import regress  # noqa: E402
+
+# Real bugs, each a one-line change someone could make by accident.
+PLANTED_BUGS = {
+    "flipped advantage sign": ("pg_loss = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(",
+                               "pg_loss = torch.max(mb_adv * ratio, mb_adv * ratio.clamp("),
+    "dropped KL term": ("return recon + beta * kl, recon, kl", "return recon, recon, kl"),
+    "goals never refreshed": ("if global_step - last_refresh_step >= args.goal_refresh_every:", "if False:"),
+}
+
+
+def run_regress(script, *flags):
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "regress.py"), script, "--tier", "smoke", *flags]
+    return subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=900)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_smoke_tier_reproduces_the_recorded_returns(script):
+    result = run_regress(script)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
+    assert "PASS" in result.stdout
+
+
+def copy_with(tmp_path, original: str, replacement: str):
+    source = open(os.path.join(ROOT, "gsf_ppo_cartpole.py")).read()
+    assert source.count(original) == 1, f"the planted bug no longer applies: {original!r}"
+    path = tmp_path / "gsf_ppo_cartpole.py"
+    path.write_text(source.replace(original, replacement))
+    return str(path)
+
+
+@pytest.mark.parametrize("bug", list(PLANTED_BUGS))
+def test_a_planted_bug_fails_the_check(tmp_path, bug):
+    script = copy_with(tmp_path, *PLANTED_BUGS[bug])
+    record = os.path.join(ROOT, "benchmarks", "recorded", "gsf_ppo_cartpole.smoke.json")
+    result = run_regress(script, "--record", record, "--seeds", "1")
+    assert result.returncode == 1, f"{bug} was not caught:\n{result.stdout[-3000:]}\n{result.stderr[-2000:]}"
+    assert "REGRESSION" in result.stdout and "DIFFERS" in result.stdout
+
+
+def test_an_untouched_copy_passes(tmp_path):
+    script = tmp_path / "gsf_ppo_cartpole.py"
+    shutil.copy(os.path.join(ROOT, "gsf_ppo_cartpole.py"), script)
+    record = os.path.join(ROOT, "benchmarks", "recorded", "gsf_ppo_cartpole.smoke.json")
+    result = run_regress(str(script), "--record", record, "--seeds", "1")
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
+
+
+def evals(*returns):
+    return [{"step": 1000 * (i + 1), "episodic_return": r, "success_rate": 0.0, "returns": [r]}
+            for i, r in enumerate(returns)]
+
+
+def test_tolerance_rule_passes_seed_noise_and_fails_a_collapse():
+    """Off the recorded platform the rule is statistical: scores within the seed spread pass."""
+    record = {"runs": {"1": evals(100, 300, 310), "2": evals(90, 280, 330), "3": evals(120, 350, 290)}}
+    noisy = {1: evals(80, 260, 300), 2: evals(110, 300, 320), 3: evals(100, 330, 280)}
+    collapsed = {1: evals(20, 30, 25), 2: evals(10, 40, 35), 3: evals(15, 20, 30)}
+    assert regress.compare(record, noisy, exact=False)
+    assert not regress.compare(record, collapsed, exact=False)
+    assert not regress.compare(record, {1: [], 2: evals(90, 280, 330), 3: evals(120, 350, 290)}, exact=False)
+
+
+def test_exact_rule_fails_on_any_difference():
+    record = {"runs": {"1": evals(100, 300, 310)}}
+    assert regress.compare(record, {1: evals(100, 300, 310)}, exact=True)
+    assert not regress.compare(record, {1: evals(100, 300, 310.0000001)}, exact=True)
