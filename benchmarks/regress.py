@@ -50,6 +50,10 @@ TIER_FLAGS = {
     "full": ["--torch-threads", "1", "--checkpoint-every", "100000"],
 }
 TIER_SEEDS = {"smoke": [1, 2, 3], "full": [1]}
+# Training curves at the last iteration, compared under the exact rule too: a short hopper run
+# scores 0 at every eval, so its returns alone would not notice a broken update.
+FINAL_SCALARS = ["losses/value_loss", "losses/policy_loss", "losses/entropy", "vae/recon_loss", "vae/kl",
+                 "reward/total", "goals/task_goal"]
 
 
 @dataclass
@@ -90,8 +94,9 @@ def git_commit() -> str:
         return "unknown"
 
 
-def run_seed(script: str, flags: list[str], seed: int, run_dir: str) -> list[dict]:
-    """Run the script for one seed; return its eval points (step, return, success rate, per-episode returns)."""
+def run_seed(script: str, flags: list[str], seed: int, run_dir: str) -> dict:
+    """Run the script for one seed; return its eval points (step, return, success rate, per-episode
+    returns) and the last value of each of FINAL_SCALARS ({} if the run failed)."""
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), PYTHONWARNINGS="ignore")
     seed_dir = os.path.join(run_dir, f"seed{seed}")
     cmd = [sys.executable, script, *flags, "--seed", str(seed), "--run-dir", seed_dir]
@@ -100,12 +105,16 @@ def run_seed(script: str, flags: list[str], seed: int, run_dir: str) -> list[dic
     if result.returncode != 0:
         tail = (result.stderr.strip() or result.stdout.strip()).splitlines()[-5:]
         print(f"seed {seed}: the script failed (exit {result.returncode}):\n  " + "\n  ".join(tail))
-        return []
-    (history_path,) = [os.path.join(d, "eval_history.json") for d in
-                       (os.path.join(seed_dir, name) for name in os.listdir(seed_dir))]
-    with open(history_path) as f:
+        return {}
+    (folder,) = [os.path.join(seed_dir, name) for name in os.listdir(seed_dir)]
+    with open(os.path.join(folder, "eval_history.json")) as f:
         evals = json.load(f)["evals"]
-    return [{k: e[k] for k in ("step", "episodic_return", "success_rate", "returns")} for e in evals]
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(folder, size_guidance={"scalars": 0})
+    events.Reload()
+    return {"evals": [{k: e[k] for k in ("step", "episodic_return", "success_rate", "returns")} for e in evals],
+            "final_scalars": {key: events.Scalars(key)[-1].value for key in FINAL_SCALARS}}
 
 
 def seed_score(evals: list[dict]) -> float:
@@ -118,12 +127,13 @@ def compare(record: dict, now: dict, exact: bool) -> bool:
     """Print recorded vs now per seed and eval point; return True if the rerun passes."""
     passed = True
     print(f"\n{'seed':>4} {'step':>9} {'recorded':>10} {'now':>10} {'success rec/now':>16}  {'':s}")
-    for seed, evals_now in now.items():
-        evals_rec = record["runs"][str(seed)]
-        if not evals_now:
+    for seed, run_now in now.items():
+        run_rec = record["runs"][str(seed)]
+        if not run_now:
             print(f"{seed:>4}  the rerun failed")
             passed = False
             continue
+        evals_rec, evals_now = run_rec["evals"], run_now["evals"]
         for i in range(max(len(evals_rec), len(evals_now))):
             rec = evals_rec[i] if i < len(evals_rec) else None
             cur = evals_now[i] if i < len(evals_now) else None
@@ -135,9 +145,15 @@ def compare(record: dict, now: dict, exact: bool) -> bool:
             fmt = lambda e, k: f"{e[k]:.4f}" if e else "-"  # noqa: E731
             print(f"{seed:>4} {step:>9} {fmt(rec, 'episodic_return'):>10} {fmt(cur, 'episodic_return'):>10} "
                   f"{fmt(rec, 'success_rate'):>7}/{fmt(cur, 'success_rate'):<8}  {mark}")
+        if exact:
+            for key, value in run_rec["final_scalars"].items():
+                same = run_now["final_scalars"].get(key) == value
+                passed = passed and same
+                print(f"{seed:>4} {'last':>9} {key}: {value:.6g} / {run_now['final_scalars'].get(key, float('nan')):.6g}"
+                      f"  {'equal' if same else 'DIFFERS'}")
     if not exact:
-        recorded_scores = [seed_score(evals) for evals in record["runs"].values()]
-        now_scores = [seed_score(evals) for evals in now.values() if evals]
+        recorded_scores = [seed_score(run["evals"]) for run in record["runs"].values()]
+        now_scores = [seed_score(run["evals"]) for run in now.values() if run]
         m, s = float(np.mean(recorded_scores)), float(np.std(recorded_scores, ddof=1)) if len(recorded_scores) > 1 else 0.0
         s = max(s, 0.05 * abs(m) + 1.0)
         threshold = m - 2 * s / np.sqrt(max(len(now_scores), 1)) - 2 * s
@@ -187,7 +203,7 @@ def main(args: Args) -> int:
         record = {"script": os.path.basename(script), "tier": args.tier,
                   "command": f"python {os.path.basename(script)} {' '.join(flags)} --seed SEED",
                   "flags": flags, "commit": git_commit(), "platform": fingerprint,
-                  "runs": {str(seed): evals for seed, evals in now.items()}}
+                  "runs": {str(seed): run for seed, run in now.items()}}
         os.makedirs(os.path.dirname(os.path.abspath(record_path)), exist_ok=True)
         with open(record_path, "w") as f:
             json.dump(record, f, indent=1)

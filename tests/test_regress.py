@@ -61,9 +61,9 @@ def test_an_untouched_copy_passes(tmp_path):
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
 
 
-def evals(*returns):
-    return [{"step": 1000 * (i + 1), "episodic_return": r, "success_rate": 0.0, "returns": [r]}
-            for i, r in enumerate(returns)]
+def evals(*returns, value_loss=1.0):
+    return {"evals": [{"step": 1000 * (i + 1), "episodic_return": r, "success_rate": 0.0, "returns": [r]}
+                      for i, r in enumerate(returns)], "final_scalars": {"losses/value_loss": value_loss}}
 
 
 def test_tolerance_rule_passes_seed_noise_and_fails_a_collapse():
@@ -73,10 +73,12 @@ def test_tolerance_rule_passes_seed_noise_and_fails_a_collapse():
     collapsed = {1: evals(20, 30, 25), 2: evals(10, 40, 35), 3: evals(15, 20, 30)}
     assert regress.compare(record, noisy, exact=False)
     assert not regress.compare(record, collapsed, exact=False)
-    assert not regress.compare(record, {1: [], 2: evals(90, 280, 330), 3: evals(120, 350, 290)}, exact=False)
+    assert not regress.compare(record, {1: {}, 2: evals(90, 280, 330), 3: evals(120, 350, 290)}, exact=False)
 
 
 def test_exact_rule_fails_on_any_difference():
     record = {"runs": {"1": evals(100, 300, 310)}}
     assert regress.compare(record, {1: evals(100, 300, 310)}, exact=True)
     assert not regress.compare(record, {1: evals(100, 300, 310.0000001)}, exact=True)
+    # equal returns (a hopper that never hops) but a different training curve
+    assert not regress.compare(record, {1: evals(100, 300, 310, value_loss=1.0001)}, exact=True)
