@@ -52,6 +52,8 @@ class Args:
     """env steps of the training run's random phase (the script's default is 10000)"""
     vae_warmup_updates: int = 20
     """VAE warm-up updates of the training run (the script's default is 1000)"""
+    env_only: bool = False
+    """time only the env (e.g. to compare --script-flags='--render-quality full')"""
     memory: bool = False
     """also measure peak resident memory with the default frame buffer full"""
     script_flags: str = ""
@@ -160,6 +162,10 @@ def main(bench: Args):
               f"render {args.render_quality}, torch threads {args.torch_threads or 'default'}", flush=True)
         for repeat in range(bench.repeats):
             env_rate, worker_rss = env_only(module, args, bench.decisions)
+            if bench.env_only:
+                env_rates.append(env_rate)
+                print(f"repeat {repeat + 1}: env only {env_rate:7.1f} decisions/s", flush=True)
+                continue
             train_rate, loop = training(module, args)
             env_rates.append(env_rate)
             train_rates.append(train_rate)
@@ -168,6 +174,9 @@ def main(bench: Args):
             print(f"repeat {repeat + 1}: env only {env_rate:7.1f} decisions/s | training {train_rate:7.1f} "
                   f"decisions/s | ratio {train_rate / env_rate:.3f}", flush=True)
 
+    if bench.env_only:
+        print(f"env only {np.median(env_rates):.1f} decisions/s")
+        return
     # Where the training loop's time goes, summed over repeats.
     total = sum(loop["seconds"] for loop in loops)
     phases = {}
