@@ -153,6 +153,13 @@ print(json.dumps({{"frames": args.vae_buffer_size, "buffer_mb": buffer.obs.nbyte
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def print_memory(bench: Args):
+    mem = memory_report(bench)
+    print(f"frame buffer of {mem['frames']:,} frames ({mem['buffer_mb']:.0f} MB): peak RSS "
+          f"{mem['rss_buffer_full_mb']:.0f} MB full, {mem['rss_peak_checkpoint_mb']:.0f} MB while writing a "
+          f"{mem['checkpoint_mb']:.0f} MB checkpoint (no env workers or models in this measurement)")
+
+
 def main(bench: Args):
     module = load_script(bench.script)
     ratios, env_rates, train_rates, loops = [], [], [], []
@@ -176,6 +183,8 @@ def main(bench: Args):
 
     if bench.env_only:
         print(f"env only {np.median(env_rates):.1f} decisions/s")
+        if bench.memory:
+            print_memory(bench)
         return
     # Where the training loop's time goes, summed over repeats.
     total = sum(loop["seconds"] for loop in loops)
@@ -196,10 +205,7 @@ def main(bench: Args):
         print(f"env workers: {len(worker_rss)} processes of {np.mean(worker_rss):.0f} MB resident each")
     print(f"peak RSS of this process {peak:.0f} MB (frame buffer filled only {args.random_steps // args.action_repeat + int(decisions / bench.repeats)} frames)")
     if bench.memory:
-        mem = memory_report(bench)
-        print(f"frame buffer of {mem['frames']:,} frames ({mem['buffer_mb']:.0f} MB): peak RSS "
-              f"{mem['rss_buffer_full_mb']:.0f} MB full, {mem['rss_peak_checkpoint_mb']:.0f} MB while writing a "
-              f"{mem['checkpoint_mb']:.0f} MB checkpoint (no env workers or models in this measurement)")
+        print_memory(bench)
     print(f"ratio {np.median(ratios):.2f}")
 
 
