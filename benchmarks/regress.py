@@ -30,6 +30,7 @@ import platform
 import subprocess
 import sys
 import tempfile
+import time
 from dataclasses import dataclass
 from typing import Optional
 
@@ -46,8 +47,9 @@ TIER_FLAGS = {
               "--random-steps", "1000", "--vae-warmup-updates", "20", "--num-envs", "2", "--num-steps", "128",
               "--num-minibatches", "4", "--update-epochs", "4", "--eval-every", "2000", "--eval-episodes", "2",
               "--goal-refresh-every", "2000", "--num-goals", "8", "--kmeans-sample", "512", "--checkpoint-every", "0"],
-    # The recorded returns of the README: 1M env steps from pixels, the script's defaults.
-    "full": ["--torch-threads", "1", "--checkpoint-every", "100000"],
+    # The recorded returns of the README: 1M env steps from pixels, the script's defaults (two torch
+    # threads on this machine, so the tolerance rule applies even on the recorded platform).
+    "full": ["--checkpoint-every", "100000"],
 }
 TIER_SEEDS = {"smoke": [1, 2, 3], "full": [1]}
 # Training curves at the last iteration, compared under the exact rule too: a short hopper run
@@ -100,13 +102,18 @@ def run_seed(script: str, flags: list[str], seed: int, run_dir: str) -> dict:
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), PYTHONWARNINGS="ignore")
     seed_dir = os.path.join(run_dir, f"seed{seed}")
     cmd = [sys.executable, script, *flags, "--seed", str(seed), "--run-dir", seed_dir]
-    print(f"running seed {seed}: {' '.join(cmd[1:])}", flush=True)
-    result = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
-    if result.returncode != 0:
-        tail = (result.stderr.strip() or result.stdout.strip()).splitlines()[-5:]
-        print(f"seed {seed}: the script failed (exit {result.returncode}):\n  " + "\n  ".join(tail))
+    os.makedirs(seed_dir, exist_ok=True)
+    log_path = os.path.join(seed_dir, "log.txt")
+    print(f"running seed {seed}: {' '.join(cmd[1:])}\n  progress: {log_path}", flush=True)
+    start = time.time()
+    with open(log_path, "w") as log:
+        returncode = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT).returncode
+    if returncode != 0:
+        with open(log_path) as log:
+            tail = [line for line in log.read().strip().splitlines() if "WARNING" not in line][-5:]
+        print(f"seed {seed}: the script failed (exit {returncode}):\n  " + "\n  ".join(tail))
         return {}
-    (folder,) = [os.path.join(seed_dir, name) for name in os.listdir(seed_dir)]
+    (folder,) = [os.path.join(seed_dir, name) for name in os.listdir(seed_dir) if name != "log.txt"]
     with open(os.path.join(folder, "eval_history.json")) as f:
         evals = json.load(f)["evals"]
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -114,7 +121,8 @@ def run_seed(script: str, flags: list[str], seed: int, run_dir: str) -> dict:
     events = EventAccumulator(folder, size_guidance={"scalars": 0})
     events.Reload()
     return {"evals": [{k: e[k] for k in ("step", "episodic_return", "success_rate", "returns")} for e in evals],
-            "final_scalars": {key: events.Scalars(key)[-1].value for key in FINAL_SCALARS}}
+            "final_scalars": {key: events.Scalars(key)[-1].value for key in FINAL_SCALARS},
+            "wall_seconds": round(time.time() - start, 1)}
 
 
 def seed_score(evals: list[dict]) -> float:
