@@ -166,7 +166,7 @@ class Args:
     gae_lambda: float = 0.95
     """lambda of generalised advantage estimation"""
     num_minibatches: int = 4
-    """minibatches per epoch (rollout 4x256 / 4 = 256 per minibatch; 16 of 64 made the update 2.7x slower)"""
+    """minibatches per epoch (rollout 4x256 / 4 = 256 per minibatch; 16 of 64 made the update 2.8x slower)"""
     update_epochs: int = 10
     """epochs over each rollout (thesis Table 4.3: 50-100)"""
     norm_adv: bool = True
@@ -739,7 +739,7 @@ def main(args: Args) -> dict:
 
     # --- evaluation [4.6.3 step 7]: mean action, conditioned on the task goal -------------------
     @torch.no_grad()
-    def evaluate(eval_index: int, record_video: bool) -> dict:
+    def evaluate(record_video: bool) -> dict:
         obs, _ = eval_envs.reset(seed=args.seed + 1_000_003 + global_step)
         stack = start_stack(encode(obs))
         goal = goal_space.centroids[goal_space.task_goal].to(device).expand(args.eval_episodes, -1)
@@ -808,7 +808,7 @@ def main(args: Args) -> dict:
 
     def run_evaluation():
         nonlocal eval_index
-        result = evaluate(eval_index, args.capture_video)
+        result = evaluate(args.capture_video)
         eval_index += 1
         writer.add_scalar("eval/episodic_return", result["episodic_return"], global_step)
         writer.add_scalar("eval/success_rate", result["success_rate"], global_step)

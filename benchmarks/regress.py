@@ -75,7 +75,6 @@ class Args:
 
 
 def platform_fingerprint() -> dict:
-    import dm_control  # noqa: F401  (version via importlib.metadata)
     import importlib.metadata as metadata
 
     cpu = "unknown"
@@ -131,6 +130,10 @@ def seed_score(evals: list[dict]) -> float:
     return float(np.mean([e["episodic_return"] for e in tail]))
 
 
+def number(eval_point: Optional[dict], key: str) -> str:
+    return f"{eval_point[key]:.4f}" if eval_point else "-"
+
+
 def compare(record: dict, now: dict, exact: bool) -> bool:
     """Print recorded vs now per seed and eval point; return True if the rerun passes."""
     passed = True
@@ -150,9 +153,8 @@ def compare(record: dict, now: dict, exact: bool) -> bool:
             if exact and not same:
                 passed = False
             step = (rec or cur)["step"]
-            fmt = lambda e, k: f"{e[k]:.4f}" if e else "-"  # noqa: E731
-            print(f"{seed:>4} {step:>9} {fmt(rec, 'episodic_return'):>10} {fmt(cur, 'episodic_return'):>10} "
-                  f"{fmt(rec, 'success_rate'):>7}/{fmt(cur, 'success_rate'):<8}  {mark}")
+            print(f"{seed:>4} {step:>9} {number(rec, 'episodic_return'):>10} {number(cur, 'episodic_return'):>10} "
+                  f"{number(rec, 'success_rate'):>7}/{number(cur, 'success_rate'):<8}  {mark}")
         if exact:
             for key, value in run_rec["final_scalars"].items():
                 same = run_now["final_scalars"].get(key) == value
