@@ -130,7 +130,9 @@ class Args:
     goal_horizon: int = 50
     """decisions an attempt at a goal may take before it counts as a failure"""
     goal_epsilon: float = 0.2
-    """probability mass spread uniformly over goals; the rest follows learning progress"""
+    """probability mass spread uniformly over goals; the rest follows learning progress (1: uniform sampling)"""
+    goal_conditioned: bool = True
+    """the policy sees the goal latent; --no-goal-conditioned feeds it zeros instead (ablation)"""
     competence_window: int = 10
     """attempts per window of C(g); LP(g) = |C(last window) - C(window before)| (eq. 4.5)"""
 
@@ -711,7 +713,10 @@ def main(args: Args) -> dict:
 
     def policy_input(latent_stack: torch.Tensor, goal_latent: torch.Tensor) -> torch.Tensor:
         """[z_{t-K+1}, ..., z_t, z_goal], each standardised by the running latent statistics."""
-        return torch.cat([normalise_latent(latent_stack).flatten(1), normalise_latent(goal_latent)], dim=1)
+        # Without goal conditioning the goal slot is zeros: its weights get no gradient, same as removing it,
+        # and the network and its random init stay the same as the full method's.
+        goal_part = normalise_latent(goal_latent) if args.goal_conditioned else torch.zeros_like(goal_latent)
+        return torch.cat([normalise_latent(latent_stack).flatten(1), goal_part], dim=1)
 
     def train_vae(num_updates: int) -> tuple[float, float]:
         recon_sum = kl_sum = 0.0
