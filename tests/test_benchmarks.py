@@ -21,3 +21,28 @@ def test_throughput_prints_rates_breakdown_and_ratio():
     table = {line.split()[0]: line for line in lines if re.match(r"^[a-z_]+ +\d+\.\d%", line)}
     assert {"env", "encode", "policy", "ppo_update", "vae_update", "total"} <= set(table), table
     assert float(table["total"].split()[1].rstrip("%")) == 100.0
+
+
+def test_diagnose_prints_quarter_means_with_the_reward_weights_applied(tmp_path):
+    """diagnose.py on a short real run: its reward rows are the logged terms times the run's weights."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONWARNINGS="ignore")
+    run = [sys.executable, os.path.join(ROOT, "gsf_ppo_cartpole.py"), "--run-dir", str(tmp_path), "--obs-type",
+           "state", "--vector-env", "sync", "--total-timesteps", "4000", "--random-steps", "1000",
+           "--vae-warmup-updates", "10", "--num-envs", "2", "--num-steps", "64", "--eval-every", "2000",
+           "--eval-episodes", "1", "--torch-threads", "1", "--w-goal", "0.3", "--checkpoint-every", "0"]
+    subprocess.run(run, check=True, capture_output=True, env=env, cwd=ROOT, timeout=600)
+    (run_dir,) = [os.path.join(tmp_path, d) for d in os.listdir(tmp_path)]
+    result = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "diagnose.py"), run_dir],
+                            capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    rows = {line[:22].strip(): line[22:].split() for line in result.stdout.splitlines()[2:] if line.strip()}
+    assert {"eval return", "explained variance", "VAE KL (nats)", "w_goal*goal term", "extrinsic_coef*task"} <= set(rows)
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    goal_term = acc.Scalars("intrinsic/goal_term")
+    # the last quarter's mean of the goal term, weighted by --w-goal 0.3
+    steps = max(e.step for e in acc.Scalars("charts/SPS"))
+    q4 = [e.value for e in goal_term if e.step > 0.75 * steps]
+    assert abs(float(rows["w_goal*goal term"][3]) - 0.3 * sum(q4) / len(q4)) < 1e-3
