@@ -46,3 +46,25 @@ def test_diagnose_prints_quarter_means_with_the_reward_weights_applied(tmp_path)
     steps = max(e.step for e in acc.Scalars("charts/SPS"))
     q4 = [e.value for e in goal_term if e.step > 0.75 * steps]
     assert abs(float(rows["w_goal*goal term"][3]) - 0.3 * sum(q4) / len(q4)) < 1e-3
+
+
+def test_ablate_records_each_run_and_skips_what_is_recorded(tmp_path):
+    small = ("--obs-type state --vector-env sync --torch-threads 1 --random-steps 1000 --vae-warmup-updates 10 "
+             "--num-envs 2 --num-steps 64 --eval-episodes 1 --num-goals 8 --kmeans-sample 256")
+    record = str(tmp_path / "ablation.json")
+    cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "ablate.py"), "gsf_ppo_cartpole.py", "--total-timesteps",
+           "3000", "--eval-every", "1000", "--variants", "full", "plain-ppo-on-latents", "--record", record,
+           f"--flags={small}", "--run-dir", str(tmp_path / "runs")]
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONWARNINGS="ignore")
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    import json
+
+    variants = json.load(open(record))["variants"]
+    assert set(variants) == {"full", "plain-ppo-on-latents"}
+    assert "--no-goal-conditioned" in variants["plain-ppo-on-latents"]["flags"]
+    steps = [e["step"] for e in variants["full"]["seeds"]["1"]["evals"]]
+    assert len(steps) >= 2 and steps[-1] >= 3000, steps
+    assert "| plain-ppo-on-latents |" in result.stdout
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert again.stdout.count("already recorded, skipped") == 2

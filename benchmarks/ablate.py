@@ -1,0 +1,128 @@
+"""The ablation table: the thesis's research questions as runs at a fixed budget.
+
+    python benchmarks/ablate.py gsf_ppo_cartpole.py --total-timesteps 100000 --seeds 1 2
+    python benchmarks/ablate.py gsf_ppo_cartpole.py --variants full no-novelty   # a subset
+    python benchmarks/ablate.py gsf_ppo_cartpole.py --table-only                 # print the recorded table
+
+Each variant is the script's defaults plus a few flags (VARIANTS below). Every finished run is
+written at once to the record (default benchmarks/recorded/<script>.ablation.json) with its
+command, commit, machine and every eval point, so a killed sweep picks up where it stopped: a
+variant and seed already recorded under the same flags is not run again.
+
+Score of a run: its mean eval return over the last third of the eval points (as in regress.py);
+the table shows it per seed, the mean and std across seeds, and the final eval return.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import tyro
+
+from regress import RECORDED, git_commit, platform_fingerprint, run_seed, seed_score
+
+# name -> (flags on top of the defaults, the question it answers)
+VARIANTS = {
+    "full": ([], "the full method"),
+    "no-novelty": (["--w1", "0"], "does the goal-discovery (novelty) term of eq. 4.9 help? (w1 = 0)"),
+    "no-lp": (["--w2", "0", "--goal-epsilon", "1"],
+              "does learning progress help? (no LP reward, goals sampled uniformly)"),
+    "no-goal-conditioning": (["--no-goal-conditioned"], "does the policy need to see the goal?"),
+    "no-latent-stacking": (["--latent-stack", "1"], "thesis Q3: does stacking latents over time help?"),
+    "pure-intrinsic": (["--extrinsic-coef", "0"], "intrinsic reward only, scored on the task reward"),
+    "plain-ppo-on-latents": (["--w1", "0", "--w2", "0", "--w-goal", "0", "--no-goal-conditioned"],
+                             "PPO on the same stacked VAE latents, task reward only, no goals"),
+}
+
+
+@dataclass
+class Args:
+    script: tyro.conf.Positional[str]
+    """the script to ablate, e.g. gsf_ppo_cartpole.py"""
+    total_timesteps: int = 100_000
+    """env steps per run (the fixed budget)"""
+    eval_every: int = 10_000
+    """env steps between evaluations"""
+    seeds: tuple[int, ...] = (1,)
+    """seeds per variant"""
+    variants: Optional[list[str]] = None
+    """run only these variants (default: all, in the order of VARIANTS)"""
+    flags: str = ""
+    """extra flags for every variant, one string, e.g. --flags='--beta 1'"""
+    record: Optional[str] = None
+    """the record to fill (default: benchmarks/recorded/<script>.ablation.json)"""
+    run_dir: Optional[str] = None
+    """keep the runs' folders here (default: a temporary folder)"""
+    table_only: bool = False
+    """print the table of the record and run nothing"""
+
+
+def table(record: dict) -> str:
+    lines = ["| variant | flags | score per seed | mean ± std | final eval return per seed |",
+             "|---|---|---|---|---|"]
+    for name in VARIANTS:
+        entry = record["variants"].get(name)
+        if not entry or not entry["seeds"]:
+            continue
+        runs = [entry["seeds"][s] for s in sorted(entry["seeds"], key=int)]
+        scores = [seed_score(r["evals"]) for r in runs]
+        finals = [r["evals"][-1]["episodic_return"] for r in runs]
+        seeds = ", ".join(f"s{s}: {v:.1f}" for s, v in zip(sorted(entry["seeds"], key=int), scores))
+        spread = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}" if len(scores) > 1 else f"{scores[0]:.1f}"
+        lines.append(f"| {name} | `{' '.join(entry['flags']) or '(defaults)'}` | {seeds} | {spread} | "
+                     f"{', '.join(f'{v:.1f}' for v in finals)} |")
+    return "\n".join(lines)
+
+
+def main(args: Args) -> int:
+    script = os.path.abspath(args.script)
+    if not os.path.isfile(script):
+        print(f"no such script: {args.script}")
+        return 2
+    unknown = [v for v in args.variants or [] if v not in VARIANTS]
+    if unknown:
+        print(f"unknown variant(s) {unknown}; known: {list(VARIANTS)}")
+        return 2
+    record_path = args.record or os.path.join(RECORDED, os.path.basename(script)[: -len(".py")] + ".ablation.json")
+    record = {"variants": {}}
+    if os.path.isfile(record_path):
+        with open(record_path) as f:
+            record = json.load(f)
+    if args.table_only:
+        print(table(record))
+        return 0
+    base = ["--total-timesteps", str(args.total_timesteps), "--eval-every", str(args.eval_every),
+            "--checkpoint-every", "0", *args.flags.split()]
+    run_dir = args.run_dir or tempfile.mkdtemp(prefix="ablate_")
+    for name in args.variants or list(VARIANTS):
+        flags = base + VARIANTS[name][0]
+        entry = record["variants"].setdefault(name, {"flags": flags, "question": VARIANTS[name][1], "seeds": {}})
+        if entry["flags"] != flags:  # another budget or extra flags: the old runs do not belong in this row
+            entry.update(flags=flags, seeds={})
+        for seed in args.seeds:
+            if str(seed) in entry["seeds"]:
+                print(f"{name} seed {seed}: already recorded, skipped")
+                continue
+            result = run_seed(script, flags, seed, os.path.join(run_dir, name))
+            if not result:
+                return 1
+            result.update(commit=git_commit(), command=f"python {os.path.basename(script)} {' '.join(flags)} "
+                          f"--seed {seed}", machine=platform_fingerprint())
+            entry["seeds"][str(seed)] = result
+            os.makedirs(os.path.dirname(record_path), exist_ok=True)
+            with open(record_path + ".tmp", "w") as f:
+                json.dump(record, f, indent=1)
+            os.replace(record_path + ".tmp", record_path)
+            print(f"{name} seed {seed}: score {seed_score(result['evals']):.1f}, "
+                  f"final {result['evals'][-1]['episodic_return']:.1f}, {result['wall_seconds']:.0f} s", flush=True)
+    print(table(record))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(tyro.cli(Args)))
