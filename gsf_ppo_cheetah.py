@@ -101,8 +101,8 @@ class Args:
     # --- beta-VAE [4.1.2, Table 4.1] ---
     latent_dim: int = 32
     """size of the VAE latent"""
-    beta: float = 4.0
-    """weight of the KL term of the ELBO (eq. 4.2)"""
+    beta: float = 1.0
+    """weight of the KL term of the ELBO (eq. 4.2); thesis 4, at which cheetah's VAE collapses (KL 0.002 nats)"""
     vae_lr: float = 1e-3
     """Adam learning rate of the VAE"""
     vae_batch_size: int = 32
