@@ -63,7 +63,9 @@ class Args:
 
 
 def table(record: dict) -> str:
-    lines = ["| variant | flags | score per seed | mean ± std | final eval return per seed |",
+    budgets = sorted({" ".join(e["flags"][:4]) for e in record["variants"].values() if e["seeds"]})
+    lines = [f"runs: {', '.join(budgets)} (flags beyond the variant's below; score: mean eval return, last third)", "",
+             "| variant | flags | score per seed | mean ± std | final eval return per seed |",
              "|---|---|---|---|---|"]
     for name in VARIANTS:
         entry = record["variants"].get(name)
@@ -74,7 +76,7 @@ def table(record: dict) -> str:
         finals = [r["evals"][-1]["episodic_return"] for r in runs]
         seeds = ", ".join(f"s{s}: {v:.1f}" for s, v in zip(sorted(entry["seeds"], key=int), scores))
         spread = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}" if len(scores) > 1 else f"{scores[0]:.1f}"
-        lines.append(f"| {name} | `{' '.join(entry['flags']) or '(defaults)'}` | {seeds} | {spread} | "
+        lines.append(f"| {name} | `{' '.join(VARIANTS[name][0]) or '(defaults)'}` | {seeds} | {spread} | "
                      f"{', '.join(f'{v:.1f}' for v in finals)} |")
     return "\n".join(lines)
 
