@@ -751,6 +751,7 @@ def main(args: Args) -> dict:
         returns = np.zeros(args.eval_episodes)
         traces = [{} for _ in range(args.eval_episodes)]  # per episode: metric -> values per control step
         frames = []
+        latents, targets = [], []  # per decision, for the probe of what the latent carries
         finished = np.zeros(args.eval_episodes, dtype=bool)
         while not finished.all():
             mean_action = agent.actor_mean(policy_input(stack, goal))
@@ -762,17 +763,21 @@ def main(args: Args) -> dict:
             else:
                 final_obs = obs
             returns += reward * ~finished
-            for key, values in step_metrics(info, done).items():
+            metrics = step_metrics(info, done)
+            for key, values in metrics.items():
                 for i in np.flatnonzero(~finished):
                     traces[i].setdefault(key, []).extend(values[i])
             z = encode(final_obs)
+            latents.append(z.cpu())
+            targets.append(probe_targets(metrics))
             if record_video and not finished[0]:
                 frames.append(video_frame(final_obs[0], z[0], goal[0]))
             stack = torch.cat([stack[:, 1:], z[:, None]], dim=1)
             finished |= done
         successes = [episode_success({k: np.array(v) for k, v in trace.items()}, args) for trace in traces]
         return {"episodic_return": float(returns.mean()), "success_rate": float(np.mean(successes)),
-                "returns": returns.tolist(), "frames": frames}
+                "returns": returns.tolist(), "frames": frames,
+                "probe_r2": linear_probe_r2(torch.stack(latents), np.stack(targets))}
 
     @torch.no_grad()
     def video_frame(obs: np.ndarray, z: torch.Tensor, goal: torch.Tensor) -> np.ndarray:
@@ -817,9 +822,12 @@ def main(args: Args) -> dict:
         eval_index += 1
         writer.add_scalar("eval/episodic_return", result["episodic_return"], global_step)
         writer.add_scalar("eval/success_rate", result["success_rate"], global_step)
+        # The latent's probe on the agent's own evaluation episodes: all of an episode, not a rollout's quarter.
+        writer.add_scalar("eval/probe_r2", result["probe_r2"], global_step)
         writer.add_scalar("eval/task_goal", goal_space.task_goal, global_step)
         eval_history.append({"step": global_step, "episodic_return": result["episodic_return"],
                              "success_rate": result["success_rate"], "returns": result["returns"],
+                             "probe_r2": result["probe_r2"],
                              "task_goal": goal_space.task_goal})
         progress.set_eval(result["episodic_return"], result["success_rate"])
         if result["frames"]:
@@ -1140,18 +1148,21 @@ def main(args: Args) -> dict:
     return summary
 
 
-def linear_probe_r2(latents: torch.Tensor, targets: np.ndarray) -> float:
+def linear_probe_r2(latents: torch.Tensor, targets: np.ndarray, block: int = 16) -> float:
     """How much of the task state a linear map from mu recovers (SPEC "known risks"): latents
-    (T, N, d) and targets (T, N, m) of one rollout; fit on half the envs, R^2 on the other half
-    (on the two halves of the rollout with one env), averaged over target dims."""
+    (T, N, d) and targets (T, N, m) of one rollout or evaluation. A ridge fit on alternate blocks of
+    `block` decisions of every env, R^2 on the blocks between, averaged over target dims. Blocks,
+    not single steps: neighbouring frames are near copies, so a random split would flatter the probe;
+    and not one env against another: a rollout shows each env only a quarter of an episode."""
+    block = max(1, min(block, latents.shape[0] // 2))
     x = torch.cat([latents.double(), torch.ones(*latents.shape[:2], 1, dtype=torch.float64)], dim=2)
     y = torch.as_tensor(targets, dtype=torch.float64)
-    if x.shape[1] == 1:
-        x, y = x.transpose(0, 1), y.transpose(0, 1)  # split along time instead
-    half = x.shape[1] // 2
-    x_fit, y_fit = x[:, :half].reshape(-1, x.shape[2]), y[:, :half].reshape(-1, y.shape[2])
-    x_test, y_test = x[:, half:].reshape(-1, x.shape[2]), y[:, half:].reshape(-1, y.shape[2])
-    weights = torch.linalg.lstsq(x_fit, y_fit).solution
+    fit_rows = (torch.arange(x.shape[0]) // block) % 2 == 0
+    x_fit, y_fit = x[fit_rows].reshape(-1, x.shape[2]), y[fit_rows].reshape(-1, y.shape[2])
+    x_test, y_test = x[~fit_rows].reshape(-1, x.shape[2]), y[~fit_rows].reshape(-1, y.shape[2])
+    gram = x_fit.T @ x_fit
+    ridge = 1e-3 * gram.diagonal().mean() * torch.eye(x.shape[2], dtype=torch.float64)
+    weights = torch.linalg.solve(gram + ridge, x_fit.T @ y_fit)
     residual = ((y_test - x_test @ weights) ** 2).sum(0)
     total = ((y_test - y_test.mean(0)) ** 2).sum(0).clamp_min(1e-12)
     return float((1 - residual / total).mean())

@@ -22,7 +22,8 @@ ROWS = [  # (label, TensorBoard tag)
     ("approx KL (PPO)", "losses/approx_kl"),
     ("VAE recon loss", "vae/recon_loss"),
     ("VAE KL (nats)", "vae/kl"),
-    ("VAE probe R^2", "vae/probe_r2"),
+    ("VAE probe R^2 (rollout)", "vae/probe_r2"),
+    ("VAE probe R^2 (eval)", "eval/probe_r2"),
     ("goal reach rate", "goals/reach_rate"),
     ("goal competence", "goals/competence_mean"),
 ]

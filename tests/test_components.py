@@ -197,3 +197,16 @@ def test_success_rule_on_pole_angle_traces():
 def test_longest_run():
     assert gsf.longest_run(np.array([1, 1, 0, 1, 1, 1, 0], bool)) == 3
     assert gsf.longest_run(np.zeros(5, bool)) == 0
+
+
+def test_latent_probe_sees_what_the_latent_carries_and_nothing_else():
+    # A pole swinging at a different speed in each env: (cos, sin) of its angle as the targets.
+    T, N = 128, 4
+    angle = torch.arange(T, dtype=torch.float64)[:, None] * torch.tensor([0.05, 0.11, -0.07, 0.13]) + torch.arange(N)
+    targets = torch.stack([angle.cos(), angle.sin()], dim=-1).numpy()
+    noise = torch.randn(T, N, 32, generator=torch.Generator().manual_seed(0))
+    # carries the pole: two latent dims are linear in (cos, sin), the rest is noise
+    carries = torch.cat([torch.as_tensor(targets) * 2.0 + 0.5, noise[..., 2:]], dim=-1)
+    assert gsf.linear_probe_r2(carries.float(), targets) > 0.95
+    # pure noise: nothing to recover on the held-out blocks
+    assert gsf.linear_probe_r2(noise.float(), targets) < 0.2
