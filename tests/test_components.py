@@ -210,3 +210,6 @@ def test_latent_probe_sees_what_the_latent_carries_and_nothing_else():
     assert gsf.linear_probe_r2(carries.float(), targets) > 0.95
     # pure noise: nothing to recover on the held-out blocks
     assert gsf.linear_probe_r2(noise.float(), targets) < 0.2
+    # a short rollout (64 decisions for 33 weights): scored on the rows it was fitted to, noise would
+    # look nearly perfect; scored on held-out blocks it must not
+    assert gsf.linear_probe_r2(noise[:32, :2].float(), targets[:32, :2]) < 0.2
