@@ -117,6 +117,8 @@ class Args:
     """VAE updates on the random-phase frames before PPO starts"""
     vae_updates_per_rollout: int = 2
     """VAE updates after each PPO rollout (8 cost 21% of the loop's time, 2 cost 7%: benchmarks/throughput.py)"""
+    vae_freeze_step: int = 0
+    """env step from which the VAE stops learning, so the policy's input holds still (0: never, as the thesis)"""
     state_decoder_std: float = 0.1
     """std of the state VAE's Gaussian decoder (1.0 collapses the latent at beta 4: KL 0.000)"""
 
@@ -1112,9 +1114,11 @@ def main(args: Args) -> dict:
                     check_finite(grad_norm, "PPO gradient", global_step)
                     optimizer.step()
 
-        # --- VAE keeps learning online from the frame buffer [4.1.2] --------------------------
+        # --- VAE keeps learning online from the frame buffer [4.1.2], until --vae-freeze-step ----
+        # Each VAE step moves every latent the policy and value read; frozen, they are fixed inputs.
+        vae_frozen = 0 < args.vae_freeze_step <= global_step
         with timer("vae_update"):
-            recon, kl = train_vae(args.vae_updates_per_rollout)
+            recon, kl = train_vae(0 if vae_frozen else args.vae_updates_per_rollout)
         if global_step - last_refresh_step >= args.goal_refresh_every:
             with timer("goal_refresh"):
                 draw_goal_space(refresh_goals(), os.path.join(run_path, "images"))

@@ -230,3 +230,21 @@ def test_vae_updates_per_rollout_zero_freezes_the_vae_after_its_warm_up(tmp_path
         assert all(e.value > 0 for e in scalars(run_dir).Scalars("vae/kl"))
     same = all(torch.equal(vaes[0][k], vaes[1][k]) for k in vaes[0])
     assert same == (updates == 0)
+
+
+def test_vae_freeze_step_stops_the_vae_after_it_has_trained_online(tmp_path):
+    """--vae-freeze-step 2500: runs of 3000 and 4000 env steps end with the same VAE (nothing learned
+    after step 2500), and it is not the warm-up's (it learned online until then). --no-anneal-lr: the
+    annealed learning rate depends on the run's length, so the two runs would part before step 2500."""
+    from common.checkpoint import load_checkpoint
+
+    def final_vae(name, steps, *flags):
+        run_script(tmp_path / name, "--obs-type", "state", "--vector-env", "sync", "--total-timesteps", steps,
+                   "--no-anneal-lr", *flags)
+        return load_checkpoint(os.path.join(only_run_dir(tmp_path / name), "last.ckpt"))["vae"]
+
+    frozen_at_2500 = final_vae("a", "3000", "--vae-freeze-step", "2500")
+    frozen_at_2500_longer = final_vae("b", "4000", "--vae-freeze-step", "2500")
+    warm_up_only = final_vae("c", "3000", "--vae-updates-per-rollout", "0")
+    assert all(torch.equal(frozen_at_2500[k], frozen_at_2500_longer[k]) for k in frozen_at_2500)
+    assert not all(torch.equal(frozen_at_2500[k], warm_up_only[k]) for k in frozen_at_2500)
