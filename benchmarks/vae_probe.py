@@ -61,6 +61,7 @@ def main():
     parser.add_argument("--frames", choices=["uniform", "random"], default="uniform", help="which frames (see above)")
     parser.add_argument("--updates", type=int, default=1000, help="VAE updates (the scripts' warm-up is 1,000)")
     parser.add_argument("--beta", type=float, default=4.0, help="beta of the ELBO")
+    parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (the scripts' --vae-lr)")
     parser.add_argument("--foreground-weight", type=float, default=0.0, help="as the scripts' flag (0: plain BCE)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the VAE's init and batches")
     parser.add_argument("--num-frames", type=int, default=12_000, help="frames rendered; the last sixth is held out")
@@ -76,7 +77,7 @@ def main():
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     vae = gsf.PixelVAE(3, 32)
-    optimizer = torch.optim.Adam(vae.parameters(), lr=1e-3)
+    optimizer = torch.optim.Adam(vae.parameters(), lr=args.lr)
     start = time.time()
     for update in range(args.updates):
         batch = x_train[rng.integers(0, num_train, 32)]
@@ -101,6 +102,7 @@ def main():
     neighbours = torch.cdist(mu_test, mu_train).topk(10, largest=False).indices
     knn = r2(fit_y[neighbours].mean(1), y_test)
     print(f"frames={args.frames} beta={args.beta} foreground_weight={args.foreground_weight} updates={args.updates} "
+          f"lr={args.lr} "
           f"seed={args.seed}: held-out KL {kl:.2f} nats | linear R^2 cos/sin/cart {linear[0]:.2f}/{linear[1]:.2f}/"
           f"{linear[2]:.2f} | kNN R^2 {knn[0]:.2f}/{knn[1]:.2f}/{knn[2]:.2f} | {time.time() - start:.0f} s", flush=True)
 
