@@ -84,7 +84,7 @@ class Args:
 
     # --- environment [4.1.1, 4.6.3] ---
     obs_type: str = "pixels"
-    """pixels (64x64 RGB camera 0) or state (flattened proprioceptive vector)"""
+    """pixels (64x64 RGB camera 0), state (flattened proprioceptive vector) or position (state without velocities)"""
     render_quality: str = "fast"
     """fast (no shadows, reflections, multisampling; ~15x faster on CPU) or full (DMC's look)"""
     action_repeat: int = 2
@@ -588,8 +588,8 @@ class Agent(nn.Module):
 # ------------------------------------------------------------------------------------------------
 def validate_args(args: Args) -> Optional[str]:
     """The first problem with the flags, as one line, or None."""
-    if args.obs_type not in ("pixels", "state"):
-        return f"--obs-type must be 'pixels' or 'state', got {args.obs_type!r}"
+    if args.obs_type not in ("pixels", "state", "position"):
+        return f"--obs-type must be 'pixels', 'state' or 'position', got {args.obs_type!r}"
     if args.render_quality not in ("fast", "full"):
         return f"--render-quality must be 'fast' or 'full', got {args.render_quality!r}"
     if args.vector_env not in ("async", "sync"):
@@ -821,7 +821,7 @@ def main(args: Args) -> dict:
     @torch.no_grad()
     def video_frame(obs: np.ndarray, z: torch.Tensor, goal: torch.Tensor) -> np.ndarray:
         """frame | VAE reconstruction | decoded goal, side by side (pixels); the camera in state mode."""
-        if args.obs_type == "state":
+        if args.obs_type != "pixels":
             return eval_envs.unwrapped.envs[0].unwrapped.render()
         tiles = [obs[:3].transpose(1, 2, 0)]
         for latent in (z, goal):
@@ -893,7 +893,7 @@ def main(args: Args) -> dict:
             done = terminated | truncated
             real_next_obs = np.stack([info["final_obs"][i] if done[i] else obs[i] for i in range(len(obs))])
             check_finite(real_next_obs, "observation", global_step)
-            if args.obs_type == "state":
+            if args.obs_type != "pixels":
                 obs_rms.update(real_next_obs)
             buffer.add(real_next_obs, reward)
             global_step += args.num_envs * args.action_repeat
@@ -1012,7 +1012,7 @@ def main(args: Args) -> dict:
             done = terminated | truncated
             real_next_obs = np.stack([info["final_obs"][i] if done[i] else obs[i] for i in range(N)]) if done.any() else obs
             check_finite(real_next_obs, "observation", global_step)
-            if args.obs_type == "state":
+            if args.obs_type != "pixels":
                 obs_rms.update(real_next_obs)
             buffer.add(real_next_obs, reward)
             # One batched encode: the frames the actions led to, plus first frames of new episodes.

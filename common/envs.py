@@ -2,7 +2,8 @@
 
 `DMCEnv` turns one dm_control task into a `gymnasium.Env`:
   * Box action space in the task's bounds; Box observation space, uint8 channels-first frames
-    (`obs_type="pixels"`) or the flattened float32 proprioceptive vector (`obs_type="state"`);
+    (`obs_type="pixels"`), the flattened float32 proprioceptive vector (`obs_type="state"`), or that
+    vector without its velocities (`obs_type="position"`: what one frame shows, for diagnosis);
   * `reset(seed=...)` reseeds the task's RNG, so the same seed gives the same first observation;
   * action repeat: one decision is applied for `action_repeat` control steps, rewards are summed;
   * DMC episodes never terminate, they are cut at 1000 control steps: `terminated` is always
@@ -72,8 +73,8 @@ class DMCEnv(gym.Env):
         edges: bool = False,
         metrics_fn: MetricsFn | None = None,
     ):
-        if obs_type not in ("pixels", "state"):
-            raise ValueError(f"obs_type must be 'pixels' or 'state', got {obs_type!r}")
+        if obs_type not in ("pixels", "state", "position"):
+            raise ValueError(f"obs_type must be 'pixels', 'state' or 'position', got {obs_type!r}")
         if render_quality not in ("fast", "full"):
             raise ValueError(f"render_quality must be 'fast' or 'full', got {render_quality!r}")
         if action_repeat < 1:
@@ -94,7 +95,7 @@ class DMCEnv(gym.Env):
             channels = 4 if edges else 3
             self.observation_space = gym.spaces.Box(0, 255, (channels, image_size, image_size), np.uint8)
         else:
-            dim = sum(int(np.prod(v.shape)) for v in self._env.observation_spec().values())
+            dim = sum(int(np.prod(v.shape)) for k, v in self._env.observation_spec().items() if self._keeps(k))
             self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
 
     # --- observations -------------------------------------------------------------------------
@@ -120,8 +121,9 @@ class DMCEnv(gym.Env):
         return self._camera.render()
 
     def _observation(self, time_step) -> np.ndarray:
-        if self.obs_type == "state":
-            return np.concatenate([np.asarray(v, np.float32).ravel() for v in time_step.observation.values()])
+        if self.obs_type != "pixels":
+            return np.concatenate([np.asarray(v, np.float32).ravel() for k, v in time_step.observation.items()
+                                   if self._keeps(k)])
         frame = self.render()
         channels = [frame]
         if self.edges:
@@ -130,6 +132,10 @@ class DMCEnv(gym.Env):
             # Thesis 4.1.1 "feature extraction": an edge map as a fourth channel.
             channels.append(cv2.Canny(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY), 50, 150)[..., None])
         return np.ascontiguousarray(np.concatenate(channels, axis=-1).transpose(2, 0, 1))
+
+    def _keeps(self, key: str) -> bool:
+        """Which entries of DMC's observation dict the vector holds: all, or all but velocities."""
+        return self.obs_type == "state" or key != "velocity"
 
     def _metrics(self) -> dict:
         return {} if self.metrics_fn is None else self.metrics_fn(self.physics)

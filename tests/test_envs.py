@@ -18,6 +18,18 @@ def test_spaces_and_dtypes(obs_type, shape, dtype):
     assert env.action_space.shape == (1,) and np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
 
 
+@pytest.mark.parametrize("domain,task", [("cartpole", "swingup"), ("cheetah", "run"), ("hopper", "hop")])
+def test_position_is_the_state_without_its_velocities(domain, task):
+    state, position = DMCEnv(domain, task, obs_type="state"), DMCEnv(domain, task, obs_type="position")
+    obs_state, _ = state.reset(seed=5)
+    obs_position, _ = position.reset(seed=5)
+    raw = suite.load(domain, task, task_kwargs={"random": 5}).reset().observation
+    without_velocity = np.concatenate([np.ravel(v) for k, v in raw.items() if k != "velocity"]).astype(np.float32)
+    np.testing.assert_array_equal(obs_position, without_velocity)
+    assert position.observation_space.shape == obs_position.shape
+    assert len(obs_state) == len(obs_position) + raw["velocity"].size
+
+
 def test_edges_channel():
     env = DMCEnv("cartpole", "swingup", obs_type="pixels", edges=True)
     obs, _ = env.reset(seed=0)

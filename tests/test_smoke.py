@@ -156,7 +156,7 @@ def test_same_seed_gives_identical_eval_returns(tmp_path, script):
 
 
 BAD_INPUT = [
-    (["--obs-type", "rgb"], "--obs-type must be 'pixels' or 'state'"),
+    (["--obs-type", "rgb"], "--obs-type must be 'pixels', 'state' or 'position'"),
     (["--num-envs", "0"], "--num-envs must be > 0"),
     (["--vae-batch-size", "-3"], "--vae-batch-size must be > 0"),
     (["--num-goals", "5000"], "--num-goals 5000 is larger than"),
