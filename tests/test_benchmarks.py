@@ -1,5 +1,6 @@
 """The throughput benchmark runs end to end and prints what its docstring promises."""
 
+import dataclasses
 import os
 import re
 import subprocess
@@ -84,3 +85,31 @@ def test_vae_probe_prints_kl_and_both_probes():
     assert kl >= 0 and all(value <= 1 for value in r2)
     # the cart moves across the frame: even a barely trained encoder's neighbours agree on where it is
     assert r2[5] > 0.8, line
+
+
+def test_vae_probe_reads_a_runs_checkpoint(tmp_path):
+    import torch
+
+    import gsf_ppo_cartpole as gsf
+    from common.checkpoint import save_checkpoint
+
+    paths = []
+    for seed in (0, 1):  # two VAEs, two checkpoints
+        torch.manual_seed(seed)
+        paths.append(tmp_path / f"pixels{seed}.ckpt")
+        save_checkpoint({"args": dataclasses.asdict(gsf.Args()), "global_step": 1234 + seed,
+                         "vae": gsf.PixelVAE(3, 32).state_dict()}, str(paths[-1]))
+    state = tmp_path / "state.ckpt"
+    save_checkpoint({"args": dataclasses.asdict(gsf.Args(obs_type="state")), "global_step": 1, "vae": {}}, str(state))
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONWARNINGS="ignore")
+    cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "vae_probe.py"), "--num-frames", "600", "--checkpoint"]
+    lines = []
+    for path in paths:
+        result = subprocess.run(cmd + [str(path)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+        assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+        lines.append(result.stdout.strip().splitlines()[-1])
+        assert f"checkpoint={path} step=" in lines[-1] and "kNN R^2" in lines[-1], lines[-1]
+    # each probe measures the saved VAE itself (a VAE trained here from --seed would print the same twice)
+    assert lines[0].split(": held-out")[1].split(" | ")[:3] != lines[1].split(": held-out")[1].split(" | ")[:3]
+    refused = subprocess.run(cmd + [str(state)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert refused.returncode != 0 and "not an RGB pixel run" in refused.stderr
