@@ -87,8 +87,8 @@ class Args:
     """pixels (64x64 RGB camera 0), state (flattened proprioceptive vector) or position (state without velocities)"""
     render_quality: str = "fast"
     """fast (no shadows, reflections, multisampling; ~15x faster on CPU) or full (DMC's look)"""
-    action_repeat: int = 2
-    """control steps per decision; rewards are summed over the repeat [4.6.3]"""
+    action_repeat: int = 8
+    """control steps per decision, rewards summed [4.6.3]; thesis 2: 3 stacked frames then barely show velocity"""
     edges: bool = False
     """append a Canny edge map as a 4th channel [4.1.1 feature extraction]"""
     num_envs: int = 4
@@ -103,10 +103,10 @@ class Args:
     """size of the VAE latent"""
     beta: float = 4.0
     """weight of the KL term of the ELBO (eq. 4.2)"""
-    foreground_weight: float = 0.0
+    foreground_weight: float = 15.0
     """extra weight in the VAE's reconstruction loss on pixels unlike the buffer's mean frame (0: the thesis's BCE)"""
-    vae_lr: float = 1e-3
-    """Adam learning rate of the VAE"""
+    vae_lr: float = 1e-4
+    """Adam learning rate of the VAE; thesis 1e-3, which moves the policy's input faster than it can follow"""
     vae_batch_size: int = 32
     """frames per VAE update"""
     vae_buffer_size: int = 100_000

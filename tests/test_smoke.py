@@ -21,6 +21,8 @@ SMALL = [
     "--kmeans-sample", "256", "--vae-updates-per-rollout", "2", "--competence-window", "2",
     # one torch thread: the env workers need the other core (measured: 2 threads here thrash)
     "--torch-threads", "1",
+    # the eval steps and frame counts asserted below are those of action repeat 2 (cartpole's default is 8)
+    "--action-repeat", "2",
 ]
 
 CLEANRL_KEYS = ["charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate",
@@ -122,8 +124,9 @@ def test_checkpoint_loads_and_resumes(tmp_path):
 def test_pixel_eval_only_writes_a_video_of_frame_reconstruction_and_goal(tmp_path):
     import cv2
 
+    # --vae-lr 1e-3: the 10 warm-up updates of this budget at cartpole's default 1e-4 leave the decoder's output flat
     run_script(tmp_path, "--obs-type", "pixels", "--vector-env", "sync", "--total-timesteps", "2000",
-               "--eval-every", "0")
+               "--eval-every", "0", "--vae-lr", "1e-3")
     run_dir = only_run_dir(tmp_path)
     run_script(tmp_path, "--obs-type", "pixels", "--vector-env", "sync", "--eval-only", "--capture-video",
                "--resume", os.path.join(run_dir, "last.ckpt"))
