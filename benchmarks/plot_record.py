@@ -48,6 +48,8 @@ def plot(record: dict, thesis: float | None = None) -> np.ndarray:
 THESIS = {"gsf_ppo_cartpole.py": 874.84, "gsf_ppo_cheetah.py": 734.22, "gsf_ppo_hopper.py": 275.10}
 
 if __name__ == "__main__":
+    if len(sys.argv) != 3:
+        sys.exit("usage: python benchmarks/plot_record.py RECORD.json OUT.png")
     record_path, png_path = sys.argv[1], sys.argv[2]
     with open(record_path) as f:
         record = json.load(f)
