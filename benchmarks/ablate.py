@@ -7,7 +7,8 @@
 Each variant is the script's defaults plus a few flags (VARIANTS below). Every finished run is
 written at once to the record (default benchmarks/recorded/<script>.ablation.json) with its
 command, commit, machine and every eval point, so a killed sweep picks up where it stopped: a
-variant and seed already recorded under the same flags is not run again.
+variant and seed already recorded under the same flags and the same script defaults is not run again
+(a row recorded before the script's defaults changed is run afresh).
 
 Score of a run: its mean eval return over the last third of the eval points (as in regress.py);
 the table shows it per seed, the mean and std across seeds, and the final eval return.
@@ -17,6 +18,8 @@ from __future__ import annotations
 
 import json
 import os
+import dataclasses
+import importlib.util
 import tempfile
 from dataclasses import dataclass
 from typing import Optional
@@ -62,6 +65,14 @@ class Args:
     """print the table of the record and run nothing"""
 
 
+def script_defaults(script: str) -> dict:
+    """The script's Args defaults, as a row's runs depend on them as much as on its flags."""
+    spec = importlib.util.spec_from_file_location("ablated_script", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return json.loads(json.dumps(dataclasses.asdict(module.Args())))  # as the record stores them
+
+
 def table(record: dict) -> str:
     budgets = sorted({" ".join(e["flags"][:4]) for e in record["variants"].values() if e["seeds"]})
     lines = [f"runs: {', '.join(budgets)} (flags beyond the variant's below; score: mean eval return, last third)", "",
@@ -101,11 +112,14 @@ def main(args: Args) -> int:
     base = ["--total-timesteps", str(args.total_timesteps), "--eval-every", str(args.eval_every),
             "--checkpoint-every", "0", *args.flags.split()]
     run_dir = args.run_dir or tempfile.mkdtemp(prefix="ablate_")
+    defaults = script_defaults(script)
     for name in args.variants or list(VARIANTS):
         flags = base + VARIANTS[name][0]
-        entry = record["variants"].setdefault(name, {"flags": flags, "question": VARIANTS[name][1], "seeds": {}})
-        if entry["flags"] != flags:  # another budget or extra flags: the old runs do not belong in this row
-            entry.update(flags=flags, seeds={})
+        entry = record["variants"].setdefault(name, {"flags": flags, "defaults": defaults,
+                                                     "question": VARIANTS[name][1], "seeds": {}})
+        if entry["flags"] != flags or entry.get("defaults") != defaults:
+            # another budget, extra flags or other script defaults: the old runs do not belong in this row
+            entry.update(flags=flags, defaults=defaults, seeds={})
         for seed in args.seeds:
             if str(seed) in entry["seeds"]:
                 print(f"{name} seed {seed}: already recorded, skipped")

@@ -69,6 +69,13 @@ def test_ablate_records_each_run_and_skips_what_is_recorded(tmp_path):
     assert "| plain-ppo-on-latents |" in result.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert again.stdout.count("already recorded, skipped") == 2
+    # a row recorded under other script defaults is run afresh, the other row is kept
+    recorded = json.load(open(record))
+    recorded["variants"]["full"]["defaults"]["action_repeat"] += 1
+    json.dump(recorded, open(record, "w"))
+    third = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert third.returncode == 0 and third.stdout.count("already recorded, skipped") == 1, third.stdout[-2000:]
+    assert "plain-ppo-on-latents seed 1: already recorded, skipped" in third.stdout
 
 
 def test_vae_probe_prints_kl_and_both_probes():
