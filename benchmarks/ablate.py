@@ -16,10 +16,11 @@ the table shows it per seed, the mean and std across seeds, and the final eval r
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
 import json
 import os
-import dataclasses
-import importlib.util
+import sys
 import tempfile
 from dataclasses import dataclass
 from typing import Optional
@@ -67,9 +68,9 @@ class Args:
 
 def script_defaults(script: str) -> dict:
     """The script's Args defaults, as a row's runs depend on them as much as on its flags."""
-    spec = importlib.util.spec_from_file_location("ablated_script", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    if os.path.dirname(script) not in sys.path:
+        sys.path.insert(0, os.path.dirname(script))  # the script imports common/ from beside it
+    module = importlib.import_module(os.path.basename(script)[: -len(".py")])
     return json.loads(json.dumps(dataclasses.asdict(module.Args())))  # as the record stores them
 
 

@@ -102,6 +102,7 @@ def run_seed(script: str, flags: list[str], seed: int, run_dir: str) -> dict:
     seed_dir = os.path.join(run_dir, f"seed{seed}")
     cmd = [sys.executable, script, *flags, "--seed", str(seed), "--run-dir", seed_dir]
     os.makedirs(seed_dir, exist_ok=True)
+    earlier = set(os.listdir(seed_dir)) | {"log.txt"}  # a reused --run-dir may hold the folders of earlier runs
     log_path = os.path.join(seed_dir, "log.txt")
     print(f"running seed {seed}: {' '.join(cmd[1:])}\n  progress: {log_path}", flush=True)
     start = time.time()
@@ -112,7 +113,7 @@ def run_seed(script: str, flags: list[str], seed: int, run_dir: str) -> dict:
             tail = [line for line in log.read().strip().splitlines() if "WARNING" not in line][-5:]
         print(f"seed {seed}: the script failed (exit {returncode}):\n  " + "\n  ".join(tail))
         return {}
-    (folder,) = [os.path.join(seed_dir, name) for name in os.listdir(seed_dir) if name != "log.txt"]
+    (folder,) = [os.path.join(seed_dir, name) for name in os.listdir(seed_dir) if name not in earlier]
     with open(os.path.join(folder, "eval_history.json")) as f:
         evals = json.load(f)["evals"]
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
