@@ -709,7 +709,7 @@ def main(args: Args) -> dict:
     competence = CompetenceTracker(args.num_goals, args.competence_window)
     novelty_memory = NoveltyMemory(args.novelty_memory, args.latent_dim, args.novelty_k)
     # Normalisers, all saved with the model so a loaded agent evaluates as it trained.
-    obs_rms = RunningMeanStd(shape=obs_shape)  # state mode: VAE inputs
+    obs_rms = RunningMeanStd(shape=obs_shape)  # state/position modes: VAE inputs
     latent_rms = RunningMeanStd(shape=(args.latent_dim,))  # policy inputs
     novelty_rms = RunningMeanStd(shape=())  # novelty scale
     distance_rms = RunningMeanStd(shape=())  # goal-distance scale
@@ -822,7 +822,7 @@ def main(args: Args) -> dict:
 
     @torch.no_grad()
     def video_frame(obs: np.ndarray, z: torch.Tensor, goal: torch.Tensor) -> np.ndarray:
-        """frame | VAE reconstruction | decoded goal, side by side (pixels); the camera in state mode."""
+        """frame | VAE reconstruction | decoded goal, side by side (pixels); the camera in state/position modes."""
         if args.obs_type != "pixels":
             return eval_envs.unwrapped.envs[0].unwrapped.render()
         tiles = [obs[:3].transpose(1, 2, 0)]
