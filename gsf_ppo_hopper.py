@@ -189,6 +189,8 @@ class Args:
     """gradient clipping norm"""
     hidden_size: int = 256
     """width of the actor and critic MLPs"""
+    init_log_std: float = 0.0
+    """log std of the policy's Gaussian at the start (0: std 1, as CleanRL; the thesis gives none)"""
 
     # --- evaluation [4.6.3 step 7, 4.6.4] ---
     eval_every: int = 50_000
@@ -552,7 +554,7 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
 class Agent(nn.Module):
     """pi(a | z_{t-K+1..t}, z_goal) and V(z_{t-K+1..t}, z_goal): Gaussian actions."""
 
-    def __init__(self, input_dim: int, action_dim: int, hidden: int):
+    def __init__(self, input_dim: int, action_dim: int, hidden: int, init_log_std: float = 0.0):
         super().__init__()
         self.critic = nn.Sequential(
             layer_init(nn.Linear(input_dim, hidden)), nn.Tanh(),
@@ -564,7 +566,7 @@ class Agent(nn.Module):
             layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
             layer_init(nn.Linear(hidden, action_dim), std=0.01),
         )
-        self.actor_logstd = nn.Parameter(torch.zeros(1, action_dim))
+        self.actor_logstd = nn.Parameter(torch.full((1, action_dim), init_log_std))
 
     def get_value(self, x):
         return self.critic(x)
@@ -697,7 +699,7 @@ def main(args: Args) -> dict:
         vae = StateVAE(obs_shape[0], args.latent_dim, args.state_decoder_std).to(device)
     vae_optimizer = torch.optim.Adam(vae.parameters(), lr=args.vae_lr)
     policy_input_dim = (args.latent_stack + 1) * args.latent_dim
-    agent = Agent(policy_input_dim, action_dim, args.hidden_size).to(device)
+    agent = Agent(policy_input_dim, action_dim, args.hidden_size, args.init_log_std).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
 
     buffer = FrameBuffer(args.vae_buffer_size, obs_shape, np.uint8 if args.obs_type == "pixels" else np.float32)
