@@ -603,6 +603,10 @@ def validate_args(args: Args) -> Optional[str]:
         if field.name == "seed" or isinstance(value, bool) or not isinstance(value, (int, float)):
             continue
         flag = "--" + field.name.replace("_", "-")
+        if field.name == "init_log_std":  # a log: any sign, but a number
+            if not np.isfinite(value):
+                return f"{flag} must be a finite number, got {value}"
+            continue
         if field.name in positive and not value > 0:
             return f"{flag} must be > 0, got {value}"
         if not value >= 0:  # also catches NaN

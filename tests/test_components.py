@@ -287,3 +287,8 @@ def test_policy_starts_at_the_given_log_std(init_log_std):
     assert np.allclose((action - mean).std(0).numpy(), np.exp(init_log_std), rtol=0.03)
     # a Gaussian's entropy per dimension is 0.5 * log(2 pi e) + log std
     assert np.allclose(entropy.numpy(), 2 * (0.5 * np.log(2 * np.pi * np.e) + init_log_std), atol=1e-5)
+
+
+def test_a_negative_init_log_std_is_valid_input():
+    assert gsf.validate_args(gsf.Args(init_log_std=-1.0)) is None
+    assert "--init-log-std" in gsf.validate_args(gsf.Args(init_log_std=float("inf")))
