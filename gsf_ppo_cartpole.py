@@ -143,6 +143,8 @@ class Args:
     # --- intrinsic reward [eq. 4.3, 4.4, 4.9] ---
     latent_stack: int = 3
     """latents the policy sees, newest last [4.1.1 time-stacking]"""
+    standardise_latents: bool = True
+    """standardise each latent dim by its running mean and std before the policy (--no-...: the raw mu)"""
     w1: float = 1.0
     """w1 of eq. 4.9: weight of the goal-discovery (novelty) term"""
     alpha: float = 0.1
@@ -737,6 +739,8 @@ def main(args: Args) -> dict:
         return torch.cat([vae.encode(vae_input(chunk))[0] for chunk in np.array_split(obs, max(1, len(obs) // 512))])
 
     def normalise_latent(z: torch.Tensor) -> torch.Tensor:
+        if not args.standardise_latents:
+            return z
         mean = torch.as_tensor(latent_rms.mean, device=device, dtype=torch.float32)
         std = torch.as_tensor(np.sqrt(latent_rms.var + 1e-8), device=device, dtype=torch.float32)
         return ((z - mean) / std).clamp(-10, 10)
