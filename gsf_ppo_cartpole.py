@@ -143,8 +143,6 @@ class Args:
     # --- intrinsic reward [eq. 4.3, 4.4, 4.9] ---
     latent_stack: int = 3
     """latents the policy sees, newest last [4.1.1 time-stacking]"""
-    standardise_latents: bool = True
-    """standardise each latent dim by its running mean and std before the policy (--no-...: the raw mu)"""
     w1: float = 1.0
     """w1 of eq. 4.9: weight of the goal-discovery (novelty) term"""
     alpha: float = 0.1
@@ -191,8 +189,6 @@ class Args:
     """gradient clipping norm"""
     hidden_size: int = 256
     """width of the actor and critic MLPs"""
-    init_log_std: float = 0.0
-    """log std of the policy's Gaussian at the start (0: std 1, as CleanRL; the thesis gives none)"""
 
     # --- evaluation [4.6.3 step 7, 4.6.4] ---
     eval_every: int = 50_000
@@ -560,7 +556,7 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
 class Agent(nn.Module):
     """pi(a | z_{t-K+1..t}, z_goal) and V(z_{t-K+1..t}, z_goal): Gaussian actions."""
 
-    def __init__(self, input_dim: int, action_dim: int, hidden: int, init_log_std: float = 0.0):
+    def __init__(self, input_dim: int, action_dim: int, hidden: int):
         super().__init__()
         self.critic = nn.Sequential(
             layer_init(nn.Linear(input_dim, hidden)), nn.Tanh(),
@@ -572,7 +568,7 @@ class Agent(nn.Module):
             layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
             layer_init(nn.Linear(hidden, action_dim), std=0.01),
         )
-        self.actor_logstd = nn.Parameter(torch.full((1, action_dim), init_log_std))
+        self.actor_logstd = nn.Parameter(torch.zeros(1, action_dim))
 
     def get_value(self, x):
         return self.critic(x)
@@ -609,10 +605,6 @@ def validate_args(args: Args) -> Optional[str]:
         if field.name == "seed" or isinstance(value, bool) or not isinstance(value, (int, float)):
             continue
         flag = "--" + field.name.replace("_", "-")
-        if field.name == "init_log_std":  # a log: any sign, but a number
-            if not np.isfinite(value):
-                return f"{flag} must be a finite number, got {value}"
-            continue
         if field.name in positive and not value > 0:
             return f"{flag} must be > 0, got {value}"
         if not value >= 0:  # also catches NaN
@@ -709,7 +701,7 @@ def main(args: Args) -> dict:
         vae = StateVAE(obs_shape[0], args.latent_dim, args.state_decoder_std).to(device)
     vae_optimizer = torch.optim.Adam(vae.parameters(), lr=args.vae_lr)
     policy_input_dim = (args.latent_stack + 1) * args.latent_dim
-    agent = Agent(policy_input_dim, action_dim, args.hidden_size, args.init_log_std).to(device)
+    agent = Agent(policy_input_dim, action_dim, args.hidden_size).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
 
     buffer = FrameBuffer(args.vae_buffer_size, obs_shape, np.uint8 if args.obs_type == "pixels" else np.float32)
@@ -739,8 +731,6 @@ def main(args: Args) -> dict:
         return torch.cat([vae.encode(vae_input(chunk))[0] for chunk in np.array_split(obs, max(1, len(obs) // 512))])
 
     def normalise_latent(z: torch.Tensor) -> torch.Tensor:
-        if not args.standardise_latents:
-            return z
         mean = torch.as_tensor(latent_rms.mean, device=device, dtype=torch.float32)
         std = torch.as_tensor(np.sqrt(latent_rms.var + 1e-8), device=device, dtype=torch.float32)
         return ((z - mean) / std).clamp(-10, 10)

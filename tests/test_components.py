@@ -272,23 +272,3 @@ def test_latent_probe_sees_what_the_latent_carries_and_nothing_else():
     # a short rollout (64 decisions for 33 weights): scored on the rows it was fitted to, noise would
     # look nearly perfect; scored on held-out blocks it must not
     assert gsf.linear_probe_r2(noise[:32, :2].float(), targets[:32, :2]) < 0.2
-
-
-# --- agent ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize("init_log_std", [0.0, -1.0])
-def test_policy_starts_at_the_given_log_std(init_log_std):
-    torch.manual_seed(0)
-    agent = gsf.Agent(input_dim=6, action_dim=2, hidden=16, init_log_std=init_log_std)
-    x = torch.randn(20_000, 6)
-    with torch.no_grad():
-        action, _, entropy, _ = agent.get_action_and_value(x)
-        mean = agent.actor_mean(x)
-    # the sampled actions' spread around the mean is exp(init_log_std), per action dimension
-    assert np.allclose((action - mean).std(0).numpy(), np.exp(init_log_std), rtol=0.03)
-    # a Gaussian's entropy per dimension is 0.5 * log(2 pi e) + log std
-    assert np.allclose(entropy.numpy(), 2 * (0.5 * np.log(2 * np.pi * np.e) + init_log_std), atol=1e-5)
-
-
-def test_a_negative_init_log_std_is_valid_input():
-    assert gsf.validate_args(gsf.Args(init_log_std=-1.0)) is None
-    assert "--init-log-std" in gsf.validate_args(gsf.Args(init_log_std=float("inf")))

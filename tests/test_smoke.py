@@ -168,7 +168,6 @@ BAD_INPUT = [
     (["--eval-only"], "--eval-only needs --resume"),
     (["--gamma", "1.5"], "--gamma must be in (0, 1]"),
     (["--beta", "-1"], "--beta must be >= 0"),
-    (["--init-log-std", "nan"], "--init-log-std must be a finite number"),
 ]
 
 
