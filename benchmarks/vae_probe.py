@@ -9,7 +9,7 @@ Frames: 12,000 renders (`--num-frames`) of gsf_ppo_cartpole.py's camera, either 
 states (cart position in [-1, 1], pole angle in [-pi, pi]; every pole angle equally often) or along
 random-action episodes (the pole mostly hanging, as in the agent's random phase). The VAE (the script's
 PixelVAE and vae_loss, Adam at `--lr`, 1e-3 by default, batch 32) trains on the first five sixths (10,000)
-and the rest (2,000) is held out. Printed: the KL on the held-out frames and two probes from mu to the
+and the rest (2,000) is held out. Printed: the KL on the held-out frames (per dimension too) and two probes from mu to the
 pole's (cos, sin) and the cart position: a ridge fit (linear R^2) and a 10-nearest-neighbour regression
 (kNN R^2, which reads what the latent carries even where it is not linear). With `--checkpoint` the VAE
 is the one a cartpole pixel run saved (no training here): what the policy's input carried at that step.
@@ -114,7 +114,8 @@ def main():
     with torch.no_grad():
         mu_train = torch.cat([vae.encode(chunk)[0] for chunk in x_train[:4000].split(500)]).double()
         mu_test, logvar_test = vae.encode(x_test)
-        kl = (-0.5 * (1 + logvar_test - mu_test.pow(2) - logvar_test.exp()).sum(1)).mean().item()
+        kl_per_dim = (-0.5 * (1 + logvar_test - mu_test.pow(2) - logvar_test.exp())).mean(0)
+        kl = kl_per_dim.sum().item()
         mu_test = mu_test.double()
     fit_y = y_train[:4000]
     # ridge probe, the same regulariser as the scripts' linear_probe_r2
@@ -125,6 +126,12 @@ def main():
     linear = r2(b @ torch.linalg.solve(gram + ridge, a.T @ fit_y), y_test)
     neighbours = torch.cdist(mu_test, mu_train).topk(10, largest=False).indices
     knn = r2(fit_y[neighbours].mean(1), y_test)
+    # a beta-VAE uses few of its dimensions; the rest sit at the prior and carry nothing (yet the scripts
+    # standardise every dimension of mu before the policy sees it)
+    used = int((kl_per_dim > 0.1).sum())
+    print(f"held-out KL per dimension (nats, largest first): "
+          f"{' '.join(f'{v:.2f}' for v in kl_per_dim.sort(descending=True).values.tolist())} "
+          f"({used} of {len(kl_per_dim)} dimensions over 0.1)")
     print(f"frames={args.frames} {label}: held-out KL {kl:.2f} nats | linear R^2 cos/sin/cart {linear[0]:.2f}/{linear[1]:.2f}/"
           f"{linear[2]:.2f} | kNN R^2 {knn[0]:.2f}/{knn[1]:.2f}/{knn[2]:.2f} | {time.time() - start:.0f} s", flush=True)
 

@@ -114,8 +114,14 @@ def test_vae_probe_reads_a_runs_checkpoint(tmp_path):
     for path in paths:
         result = subprocess.run(cmd + [str(path)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
         assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
-        lines.append(result.stdout.strip().splitlines()[-1])
+        *_, per_dim, summary = result.stdout.strip().splitlines()
+        lines.append(summary)
         assert f"checkpoint={path} step=" in lines[-1] and "kNN R^2" in lines[-1], lines[-1]
+        # the per-dimension KLs are the total's parts: 32 of them, largest first, summing to it
+        values = [float(v) for v in per_dim.split(": ")[1].split(" (")[0].split()]
+        total = float(summary.split("held-out KL ")[1].split(" nats")[0])
+        assert len(values) == 32 and values == sorted(values, reverse=True), per_dim
+        assert abs(sum(values) - total) <= 32 * 0.005 + 0.005, (sum(values), total)
     # each probe measures the saved VAE itself (a VAE trained here from --seed would print the same twice)
     assert lines[0].split(": held-out")[1].split(" | ")[:3] != lines[1].split(": held-out")[1].split(" | ")[:3]
     refused = subprocess.run(cmd + [str(state)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
