@@ -9,9 +9,9 @@ Frames: 12,000 renders (`--num-frames`) of gsf_ppo_cartpole.py's camera, either 
 states (cart position in [-1, 1], pole angle in [-pi, pi]; every pole angle equally often) or along
 random-action episodes (the pole mostly hanging, as in the agent's random phase). The VAE (the script's
 PixelVAE and vae_loss, Adam at `--lr`, 1e-3 by default, batch 32) trains on the first five sixths (10,000)
-and the rest (2,000) is held out. Printed: the KL on the held-out frames (per dimension too) and two probes from mu to the
-pole's (cos, sin) and the cart position: a ridge fit (linear R^2) and a 10-nearest-neighbour regression
-(kNN R^2, which reads what the latent carries even where it is not linear). With `--checkpoint` the VAE
+and the rest (2,000) is held out. Printed: the KL on the held-out frames, per dimension and in all, and
+two probes from mu to the pole's (cos, sin) and the cart position: a ridge fit (linear R^2) and a
+10-nearest-neighbour regression (kNN R^2, which reads what the latent carries even where it is not linear). With `--checkpoint` the VAE
 is the one a cartpole pixel run saved (no training here): what the policy's input carried at that step.
 About 2 minutes per 1,000 updates on 2 CPU cores.
 """
