@@ -6,6 +6,8 @@ import re
 import subprocess
 import sys
 
+import numpy as np
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -104,8 +106,12 @@ def test_vae_probe_reads_a_runs_checkpoint(tmp_path):
     for seed in (0, 1):  # two VAEs, two checkpoints
         torch.manual_seed(seed)
         paths.append(tmp_path / f"pixels{seed}.ckpt")
+        vae = gsf.PixelVAE(3, 32)
+        with torch.no_grad():  # three dimensions pushed off the prior: KL 0.5 * b^2 = 4.5, 2.0, 0.5 nats
+            vae.to_mu.weight[5:8] = 0
+            vae.to_mu.bias[5:8] = torch.tensor([3.0, 2.0, 1.0])
         save_checkpoint({"args": dataclasses.asdict(gsf.Args()), "global_step": 1234 + seed,
-                         "vae": gsf.PixelVAE(3, 32).state_dict()}, str(paths[-1]))
+                         "vae": vae.state_dict()}, str(paths[-1]))
     state = tmp_path / "state.ckpt"
     save_checkpoint({"args": dataclasses.asdict(gsf.Args(obs_type="state")), "global_step": 1, "vae": {}}, str(state))
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONWARNINGS="ignore")
@@ -122,6 +128,8 @@ def test_vae_probe_reads_a_runs_checkpoint(tmp_path):
         total = float(summary.split("held-out KL ")[1].split(" nats")[0])
         assert len(values) == 32 and values == sorted(values, reverse=True), per_dim
         assert abs(sum(values) - total) <= 32 * 0.005 + 0.005, (sum(values), total)
+        assert np.allclose(values[:3], [4.5, 2.0, 0.5], atol=0.1), per_dim  # the untouched dims add their own ~0
+        assert "(3 of 32 dimensions over 0.1)" in per_dim, per_dim
     # each probe measures the saved VAE itself (a VAE trained here from --seed would print the same twice)
     assert lines[0].split(": held-out")[1].split(" | ")[:3] != lines[1].split(": held-out")[1].split(" | ")[:3]
     refused = subprocess.run(cmd + [str(state)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
