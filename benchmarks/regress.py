@@ -85,11 +85,14 @@ def platform_fingerprint() -> dict:
     return {"cpu": cpu, "cpu_count": os.cpu_count(), "python": platform.python_version(), **versions}
 
 
-def git_commit() -> str:
+def git_commit(root: str = ROOT) -> str:
+    """HEAD's hash, with "-dirty" if a tracked file differs from it. The records under
+    benchmarks/recorded/ do not count: a sweep writes them itself after its first run."""
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=ROOT, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, cwd=ROOT).stdout.strip()
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=root, check=True)
+        changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                 text=True, cwd=root).stdout.splitlines()
+        dirty = [line for line in changed if not line[3:].startswith("benchmarks/recorded/")]
         return out.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

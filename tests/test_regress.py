@@ -82,3 +82,21 @@ def test_exact_rule_fails_on_any_difference():
     assert not regress.compare(record, {1: evals(100, 300, 310.0000001)}, exact=True)
     # equal returns (a hopper that never hops) but a different training curve
     assert not regress.compare(record, {1: evals(100, 300, 310, value_loss=1.0001)}, exact=True)
+
+
+def test_commit_is_dirty_for_a_changed_script_not_for_a_written_record(tmp_path):
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "benchmarks" / "recorded").mkdir(parents=True)
+    (tmp_path / "script.py").write_text("x = 1\n")
+    (tmp_path / "benchmarks" / "recorded" / "r.json").write_text("{}\n")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "init")
+    clean = regress.git_commit(str(tmp_path))
+    assert len(clean) == 40, clean
+    (tmp_path / "benchmarks" / "recorded" / "r.json").write_text('{"a": 1}\n')  # a sweep writing its record
+    assert regress.git_commit(str(tmp_path)) == clean
+    (tmp_path / "script.py").write_text("x = 2\n")
+    assert regress.git_commit(str(tmp_path)) == clean + "-dirty"
