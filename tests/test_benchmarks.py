@@ -134,3 +134,42 @@ def test_vae_probe_reads_a_runs_checkpoint(tmp_path):
     assert lines[0].split(": held-out")[1].split(" | ")[:3] != lines[1].split(": held-out")[1].split(" | ")[:3]
     refused = subprocess.run(cmd + [str(state)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert refused.returncode != 0 and "not an RGB pixel run" in refused.stderr
+
+
+def test_velocity_probe_reads_velocities_off_a_stack(tmp_path):
+    import torch
+
+    import gsf_ppo_cartpole as gsf
+    from common.checkpoint import save_checkpoint
+
+    args = gsf.Args(hidden_size=64)
+    torch.manual_seed(0)
+    vae, agent = gsf.PixelVAE(3, args.latent_dim), gsf.Agent((args.latent_stack + 1) * args.latent_dim, 1, 64)
+    latent = {"mean": np.zeros(args.latent_dim), "var": np.ones(args.latent_dim), "count": 1.0}
+    goal_space = {"centroids": torch.zeros(args.num_goals, args.latent_dim), "task_goal": 0}
+    path = tmp_path / "pixels.ckpt"
+    save_checkpoint({"args": dataclasses.asdict(args), "global_step": 4321, "vae": vae.state_dict(),
+                     "agent": agent.state_dict(), "normalisers": {"latent": latent}, "goal_space": goal_space}, str(path))
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONWARNINGS="ignore")
+    cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "velocity_probe.py"), "--checkpoint", str(path),
+           "--episodes", "4", "--hidden", "64", "--epochs", "600"]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    line, edge_line = result.stdout.strip().splitlines()[-2:]
+    match = re.search(r"step=4321: 4 episodes \(500 decisions, action repeat 8, stack 3\), held-out R\^2 \| latent stack "
+                      r"cart-vel/pole-vel (\S+)/(\S+) \| true-position stack (\S+)/(\S+) \| newest latent cos/sin/cart "
+                      r"(\S+)/(\S+)/(\S+)", line)
+    assert match, line
+    latent_cart, latent_pole, true_cart, true_pole, *_ = map(float, match.groups())
+    # three positions a decision apart fix both velocities (finite differences): a misaligned stack or target fails
+    assert true_cart > 0.85 and true_pole > 0.85, line
+    # an untrained encoder's latents carry far less of the pole's motion than the true positions do
+    assert latent_pole < true_pole - 0.2, line
+    edge = re.search(r"in (\d+)% of decisions \| held-out R\^2 in view / at the edge \((\d+) / (\d+) decisions\)",
+                     edge_line)
+    assert edge and int(edge.group(2)) + int(edge.group(3)) == 125, edge_line  # the held-out episode, split
+    state = tmp_path / "state.ckpt"
+    save_checkpoint({"args": dataclasses.asdict(gsf.Args(obs_type="state")), "global_step": 1}, str(state))
+    refused = subprocess.run(cmd[:2] + ["--checkpoint", str(state)], capture_output=True, text=True, env=env, cwd=ROOT,
+                             timeout=600)
+    assert refused.returncode != 0 and "not an RGB pixel run" in refused.stderr
