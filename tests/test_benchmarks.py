@@ -168,6 +168,12 @@ def test_velocity_probe_reads_velocities_off_a_stack(tmp_path):
     edge = re.search(r"in (\d+)% of decisions \| held-out R\^2 in view / at the edge \((\d+) / (\d+) decisions\)",
                      edge_line)
     assert edge and int(edge.group(2)) + int(edge.group(3)) == 125, edge_line  # the held-out episode, split
+    # --vae encodes the same frames with another checkpoint's VAE: with the run's own, every number is the same
+    again = subprocess.run(cmd + ["--vae", str(path)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert again.returncode == 0, again.stderr[-2000:]
+    again_line = again.stdout.strip().splitlines()[-2]
+    assert f"vae={path} step=4321" in again_line, again_line
+    assert again_line.split("held-out")[1].split(" | ")[:4] == line.split("held-out")[1].split(" | ")[:4], again_line
     state = tmp_path / "state.ckpt"
     save_checkpoint({"args": dataclasses.asdict(gsf.Args(obs_type="state")), "global_step": 1}, str(state))
     refused = subprocess.run(cmd[:2] + ["--checkpoint", str(state)], capture_output=True, text=True, env=env, cwd=ROOT,
