@@ -96,7 +96,8 @@ def play(checkpoint: dict, episodes: int, seed: int, mean_action: bool = False):
 
 def stacked(values: np.ndarray, episode_of: np.ndarray, size: int) -> np.ndarray:
     """[v_{t-size+1}, ..., v_t] per decision, the episode's first value repeated before its start (start_stack)."""
-    first = np.array([np.flatnonzero(episode_of == e)[0] for e in episode_of])
+    _, episode_start = np.unique(episode_of, return_index=True)  # episodes are numbered 0, 1, ... in play order
+    first = episode_start[episode_of]
     index = np.arange(len(values))
     return np.concatenate([values[np.maximum(index - size + 1 + k, first)] for k in range(size)], axis=1)
 

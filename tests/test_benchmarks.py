@@ -168,14 +168,45 @@ def test_velocity_probe_reads_velocities_off_a_stack(tmp_path):
     edge = re.search(r"in (\d+)% of decisions \| held-out R\^2 in view / at the edge \((\d+) / (\d+) decisions\)",
                      edge_line)
     assert edge and int(edge.group(2)) + int(edge.group(3)) == 125, edge_line  # the held-out episode, split
-    # --vae encodes the same frames with another checkpoint's VAE: with the run's own, every number is the same
-    again = subprocess.run(cmd + ["--vae", str(path)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    # --vae encodes the same frames with another checkpoint's VAE: the episodes (and so the true-position probe) stay,
+    # the latents' probes change
+    torch.manual_seed(1)
+    other = tmp_path / "other.ckpt"
+    save_checkpoint({"args": dataclasses.asdict(args), "global_step": 99, "vae": gsf.PixelVAE(3, args.latent_dim).state_dict()},
+                    str(other))
+    again = subprocess.run(cmd + ["--vae", str(other)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert again.returncode == 0, again.stderr[-2000:]
     again_line = again.stdout.strip().splitlines()[-2]
-    assert f"vae={path} step=4321" in again_line, again_line
-    assert again_line.split("held-out")[1].split(" | ")[:4] == line.split("held-out")[1].split(" | ")[:4], again_line
+    assert f"vae={other} step=99" in again_line, again_line
+    first_parts, again_parts = line.split("held-out")[1].split(" | "), again_line.split("held-out")[1].split(" | ")
+    assert again_parts[2] == first_parts[2], again_line  # true-position stack: the same frames were played
+    assert again_parts[1] != first_parts[1] and again_parts[3] != first_parts[3], again_line  # another encoder
     state = tmp_path / "state.ckpt"
     save_checkpoint({"args": dataclasses.asdict(gsf.Args(obs_type="state")), "global_step": 1}, str(state))
     refused = subprocess.run(cmd[:2] + ["--checkpoint", str(state)], capture_output=True, text=True, env=env, cwd=ROOT,
                              timeout=600)
     assert refused.returncode != 0 and "not an RGB pixel run" in refused.stderr
+
+
+def test_velocity_probe_frame_edge_is_where_the_cart_leaves_the_picture():
+    from benchmarks.velocity_probe import FRAME_EDGE
+    from common.envs import DMCEnv
+
+    env = DMCEnv("cartpole", "swingup", obs_type="pixels")
+    env.reset(seed=0)
+
+    def cart_pixels(x: float) -> int:
+        """Pixels that differ from a frame with the cart far out of the picture (pole hanging)."""
+        frames = []
+        for position in (x, 10.0):
+            with env.physics.reset_context():
+                env.physics.named.data.qpos["slider"] = position
+                env.physics.named.data.qpos["hinge_1"] = np.pi
+            frames.append(env.render().astype(int))
+        return int((np.abs(frames[0] - frames[1]).sum(-1) > 60).sum())
+
+    whole = cart_pixels(0.0)
+    assert whole > 30  # the cart and the hanging pole are drawn
+    assert cart_pixels(FRAME_EDGE - 0.1) >= 0.9 * whole  # inside the edge: the whole cart is in the picture
+    assert cart_pixels(1.8) <= 0.25 * whole  # at the rail's end: (almost) all of it has left
+    env.close()
