@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -210,3 +211,58 @@ def test_velocity_probe_frame_edge_is_where_the_cart_leaves_the_picture():
     assert cart_pixels(FRAME_EDGE - 0.1) >= 0.9 * whole  # inside the edge: the whole cart is in the picture
     assert cart_pixels(1.8) <= 0.25 * whole  # at the rail's end: (almost) all of it has left
     env.close()
+
+
+def test_position_mimic_hides_the_pole_past_the_edge_and_adds_seeded_noise(monkeypatch):
+    from benchmarks.position_mimic import degrade, install
+    from common import envs
+
+    in_view, at_edge = np.array([1.0, 0.6, 0.8], np.float32), np.array([-1.6, 0.6, 0.8], np.float32)
+    np.testing.assert_array_equal(degrade(in_view, None, 1.45, 0.0), in_view)
+    np.testing.assert_array_equal(degrade(at_edge, None, 1.45, 0.0), np.float32([-1.6, 0.0, 0.0]))
+    noisy = np.stack([degrade(in_view, rng, None, 0.05) for rng in [np.random.default_rng(0)] for _ in range(4000)])
+    assert abs(float((noisy - in_view).std()) - 0.05) < 0.003 and abs(float((noisy - in_view).mean())) < 0.003
+
+    # Patched env: the position vector itself changes, reproducibly per reset seed; restored after the test.
+    monkeypatch.setattr(envs.DMCEnv, "reset", envs.DMCEnv.reset)
+    monkeypatch.setattr(envs.DMCEnv, "_observation", envs.DMCEnv._observation)
+    obs_clean, _ = envs.DMCEnv("cartpole", "swingup", obs_type="position").reset(seed=3)
+    install(hide_pole_beyond=0.0, noise_std=0.0)
+    obs_hidden, _ = envs.DMCEnv("cartpole", "swingup", obs_type="position").reset(seed=3)
+    assert obs_clean[0] != 0 and np.any(obs_clean[1:] != 0)
+    np.testing.assert_array_equal(obs_hidden, [obs_clean[0], 0.0, 0.0])
+    install(hide_pole_beyond=None, noise_std=0.1)  # stacks on the hiding: hidden pole, then noise
+    first, second = envs.DMCEnv("cartpole", "swingup", obs_type="position"), envs.DMCEnv("cartpole", "swingup", obs_type="position")
+    np.testing.assert_array_equal(first.reset(seed=5)[0], second.reset(seed=5)[0])
+    # The pole entries are now pure noise: another seed must draw other noise.
+    assert not np.array_equal(first.reset(seed=5)[0][1:], first.reset(seed=6)[0][1:])
+    with pytest.raises(SystemExit, match="position mode"):
+        envs.DMCEnv("cartpole", "swingup", obs_type="state").reset(seed=0)
+
+
+def test_position_mimic_runs_the_script_with_the_pole_hidden(tmp_path):
+    """A real short run through the mimic: with the pole always hidden its eval probe cannot read the pole
+    (the same run without the mimic reads R² 0.65 / 0.69 at its two evals, checked); bad calls are refused."""
+    import json
+
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONWARNINGS="ignore")
+    mimic = [sys.executable, os.path.join(ROOT, "benchmarks", "position_mimic.py")]
+    flags = ["--obs-type", "position", "--vector-env", "sync", "--total-timesteps", "4000", "--random-steps", "1000",
+             "--vae-warmup-updates", "50", "--num-envs", "2", "--num-steps", "64", "--eval-every", "2000",
+             "--eval-episodes", "1", "--torch-threads", "1", "--checkpoint-every", "0", "--run-dir", str(tmp_path)]
+    result = subprocess.run(mimic + ["--hide-pole-beyond", "0", "gsf_ppo_cartpole.py", *flags],
+                            capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    (run_dir,) = os.listdir(tmp_path)
+    assert "gsf_ppo_cartpole_mimic_hide0__" in run_dir
+    evals = json.load(open(tmp_path / run_dir / "eval_history.json"))["evals"]
+    assert len(evals) == 2 and all(e["probe_r2"] < 0.3 for e in evals), [e["probe_r2"] for e in evals]
+
+    for bad, message in [([], "nothing to degrade"), (["--noise-std", "-1"], "must be >= 0")]:
+        refused = subprocess.run(mimic + bad + ["gsf_ppo_cartpole.py", *flags], capture_output=True, text=True,
+                                 env=env, cwd=ROOT, timeout=60)
+        assert refused.returncode == 2 and message in refused.stderr, refused.stderr
+    for script, obs in [("gsf_ppo_cartpole.py", "pixels"), ("gsf_ppo_hopper.py", "position")]:
+        refused = subprocess.run(mimic + ["--noise-std", "0.1", script, "--obs-type", obs], capture_output=True,
+                                 text=True, env=env, cwd=ROOT, timeout=60)
+        assert refused.returncode == 2 and "error" in refused.stderr, refused.stderr
