@@ -11,7 +11,8 @@ the critic (2 x `--hidden` tanh) on the first three quarters of the episodes, sc
 (whole episodes held out: neighbouring frames are near copies). Printed:
   * from the stack of latents: the cart's velocity and the pole's angular velocity;
   * the same from the stack of the true positions (cart x, cos and sin of the pole angle): the ceiling, what a
-    perfect encoder of one frame would give the stack;
+    perfect encoder of one frame would give the stack; and from those positions with Gaussian noise of std
+    `--position-noise` added (what `position_mimic.py --noise-std` shows a position-mode agent);
   * from the newest latent alone: cos and sin of the pole angle and the cart position;
   * how often the cart is at the frame's edge (|x| > 1.5: camera 0 shows the whole cart up to about 1.45, the rail
     ends at 1.8), and two of the probes' R^2 on the held-out decisions in view and at the edge, apart.
@@ -133,9 +134,12 @@ def main():
     parser.add_argument("--hidden", type=int, default=256, help="width of the probe MLP (the scripts' --hidden-size)")
     parser.add_argument("--epochs", type=int, default=1000, help="full-batch Adam steps per probe")
     parser.add_argument("--mean-action", action="store_true", help="play the mean action (the evaluation's policy)")
+    parser.add_argument("--position-noise", type=float, default=0.1, help="std of the noise on the noisy-position stack")
     args = parser.parse_args()
     if args.episodes < 2:
         raise SystemExit("error: --episodes must be >= 2 (a quarter of them, at least one, is held out)")
+    if args.position_noise < 0:
+        raise SystemExit("error: --position-noise must be >= 0")
     start = time.time()
     checkpoint = load_pixel_run(args.checkpoint)
     run_args = checkpoint["args"]
@@ -150,6 +154,8 @@ def main():
     size = run_args["latent_stack"]
     latent_stack = stacked(latents, episode_of, size)
     position_stack = stacked(states[:, :3], episode_of, size)
+    noise = np.random.default_rng(args.seed).normal(0.0, args.position_noise, states[:, :3].shape)
+    noisy_position_stack = stacked(states[:, :3] + noise, episode_of, size)
 
     at_edge = np.abs(states[held_out, 0]) > FRAME_EDGE  # of the held-out decisions
     predictions = {}
@@ -162,6 +168,7 @@ def main():
 
     from_latents = [held_out_r2("latent stack", latent_stack, 3), held_out_r2("latent stack", latent_stack, 4)]
     from_positions = [held_out_r2("positions", position_stack, 3), held_out_r2("positions", position_stack, 4)]
+    from_noisy = [held_out_r2("noisy positions", noisy_position_stack, column) for column in (3, 4)]
     newest = [held_out_r2("newest", latents, column) for column in (1, 2, 0)]
     edge_share = float(np.mean(np.abs(states[:, 0]) > FRAME_EDGE))
     label = f"checkpoint={args.checkpoint} step={checkpoint['global_step']}"
@@ -169,7 +176,8 @@ def main():
         label += f" vae={args.vae} step={encoder['global_step']}"
     print(f"{label}: {args.episodes} episodes ({len(frames)} decisions, action repeat {run_args['action_repeat']}, "
           f"stack {size}), held-out R^2 | latent stack cart-vel/pole-vel {from_latents[0]:.2f}/{from_latents[1]:.2f} | "
-          f"true-position stack {from_positions[0]:.2f}/{from_positions[1]:.2f} | newest latent cos/sin/cart "
+          f"true-position stack {from_positions[0]:.2f}/{from_positions[1]:.2f} | with noise std {args.position_noise:g} "
+          f"{from_noisy[0]:.2f}/{from_noisy[1]:.2f} | newest latent cos/sin/cart "
           f"{newest[0]:.2f}/{newest[1]:.2f}/{newest[2]:.2f} | {time.time() - start:.0f} s", flush=True)
     split = [(held_out_r2("newest", latents, 1, where), held_out_r2("latent stack", latent_stack, 4, where))
              for where in (~at_edge, at_edge)]

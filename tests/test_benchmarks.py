@@ -158,8 +158,8 @@ def test_velocity_probe_reads_velocities_off_a_stack(tmp_path):
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     line, edge_line = result.stdout.strip().splitlines()[-2:]
     match = re.search(r"step=4321: 4 episodes \(500 decisions, action repeat 8, stack 3\), held-out R\^2 \| latent stack "
-                      r"cart-vel/pole-vel (\S+)/(\S+) \| true-position stack (\S+)/(\S+) \| newest latent cos/sin/cart "
-                      r"(\S+)/(\S+)/(\S+)", line)
+                      r"cart-vel/pole-vel (\S+)/(\S+) \| true-position stack (\S+)/(\S+) \| with noise std 0.1 (\S+)/(\S+) \| "
+                      r"newest latent cos/sin/cart (\S+)/(\S+)/(\S+)", line)
     assert match, line
     latent_cart, latent_pole, true_cart, true_pole, *_ = map(float, match.groups())
     # three positions a decision apart fix both velocities (finite differences): a misaligned stack or target fails
@@ -170,18 +170,21 @@ def test_velocity_probe_reads_velocities_off_a_stack(tmp_path):
                      edge_line)
     assert edge and int(edge.group(2)) + int(edge.group(3)) == 125, edge_line  # the held-out episode, split
     # --vae encodes the same frames with another checkpoint's VAE: the episodes (and so the true-position probe) stay,
-    # the latents' probes change
+    # the latents' probes change; noise of std 2 on the positions must blur the velocities they give
     torch.manual_seed(1)
     other = tmp_path / "other.ckpt"
     save_checkpoint({"args": dataclasses.asdict(args), "global_step": 99, "vae": gsf.PixelVAE(3, args.latent_dim).state_dict()},
                     str(other))
-    again = subprocess.run(cmd + ["--vae", str(other)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    again = subprocess.run(cmd + ["--vae", str(other), "--position-noise", "2"], capture_output=True, text=True, env=env,
+                           cwd=ROOT, timeout=600)
     assert again.returncode == 0, again.stderr[-2000:]
     again_line = again.stdout.strip().splitlines()[-2]
     assert f"vae={other} step=99" in again_line, again_line
     first_parts, again_parts = line.split("held-out")[1].split(" | "), again_line.split("held-out")[1].split(" | ")
     assert again_parts[2] == first_parts[2], again_line  # true-position stack: the same frames were played
-    assert again_parts[1] != first_parts[1] and again_parts[3] != first_parts[3], again_line  # another encoder
+    assert again_parts[1] != first_parts[1] and again_parts[4] != first_parts[4], again_line  # another encoder
+    noisy_pole = float(re.search(r"with noise std 2 \S+/(\S+)", again_line).group(1))
+    assert noisy_pole < true_pole - 0.2, again_line
     state = tmp_path / "state.ckpt"
     save_checkpoint({"args": dataclasses.asdict(gsf.Args(obs_type="state")), "global_step": 1}, str(state))
     refused = subprocess.run(cmd[:2] + ["--checkpoint", str(state)], capture_output=True, text=True, env=env, cwd=ROOT,
@@ -232,7 +235,7 @@ def test_position_mimic_hides_the_pole_past_the_edge_and_adds_seeded_noise(monke
     assert obs_clean[0] != 0 and np.any(obs_clean[1:] != 0)
     np.testing.assert_array_equal(obs_hidden, [obs_clean[0], 0.0, 0.0])
     install(hide_pole_beyond=None, noise_std=0.1)  # stacks on the hiding: hidden pole, then noise
-    first, second = envs.DMCEnv("cartpole", "swingup", obs_type="position"), envs.DMCEnv("cartpole", "swingup", obs_type="position")
+    first, second = (envs.DMCEnv("cartpole", "swingup", obs_type="position") for _ in range(2))
     np.testing.assert_array_equal(first.reset(seed=5)[0], second.reset(seed=5)[0])
     # The pole entries are now pure noise: another seed must draw other noise.
     assert not np.array_equal(first.reset(seed=5)[0][1:], first.reset(seed=6)[0][1:])
