@@ -41,8 +41,8 @@ def degrade(position: np.ndarray, rng: Optional[np.random.Generator], hide_pole_
 
 
 def install(hide_pole_beyond: Optional[float], noise_std: float) -> None:
-    """Patch common.envs.DMCEnv so every position-mode env built from now on (vector-env workers fork
-    from this process and inherit it) returns degraded observations."""
+    """Patch the class common.envs.DMCEnv, so every env of this process, built before or after, and of the
+    vector-env workers it forks, returns degraded observations (anything but cartpole's position vector: an error)."""
     from common import envs
 
     original_reset, original_observation = envs.DMCEnv.reset, envs.DMCEnv._observation

@@ -16,7 +16,7 @@ the critic (2 x `--hidden` tanh) on the first three quarters of the episodes, sc
   * from the newest latent alone: cos and sin of the pole angle and the cart position;
   * how often the cart is at the frame's edge (|x| > 1.5: camera 0 shows the whole cart up to about 1.45, the rail
     ends at 1.8), and two of the probes' R^2 on the held-out decisions in view and at the edge, apart.
-`--mean-action` plays the evaluation's policy (the mean action) instead. About 6 minutes on 2 CPU cores for the
+`--mean-action` plays the evaluation's policy (the mean action) instead. About 5 minutes on 2 CPU cores (280 s measured) for the
 default 96 episodes; fewer starve the velocity probes (one run's pole-velocity R^2: 0.40 at 24 episodes, 0.83 at 96).
 """
 
