@@ -141,8 +141,8 @@ class Args:
     """attempts per window of C(g); LP(g) = |C(last window) - C(window before)| (eq. 4.5)"""
 
     # --- intrinsic reward [eq. 4.3, 4.4, 4.9] ---
-    latent_stack: int = 3
-    """latents the policy sees, newest last [4.1.1 time-stacking]"""
+    latent_stack: int = 5
+    """latents the policy sees, newest last [4.1.1 time-stacking]; thesis 3 (5 measured better, README)"""
     w1: float = 1.0
     """w1 of eq. 4.9: weight of the goal-discovery (novelty) term"""
     alpha: float = 0.1
