@@ -40,7 +40,8 @@ def plot(record: dict, thesis: float | None = None) -> np.ndarray:
     for i, (seed, evals) in enumerate(sorted(runs.items())):
         points = np.array([xy(e["step"], e["episodic_return"]) for e in evals], np.int32)
         cv2.polylines(canvas, [points], False, colours[i % len(colours)], 2, cv2.LINE_AA)
-    title = f"{record['script']} {record['tier']} tier: eval return, seeds {', '.join(sorted(runs))}"
+    seeds = f"seed{'s' if len(runs) > 1 else ''} {', '.join(sorted(runs))}"
+    title = f"{record['script']} {record['tier']} tier: eval return, {seeds}"
     cv2.putText(canvas, title, (MARGIN, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
     return canvas
 
