@@ -143,8 +143,6 @@ class Args:
     # --- intrinsic reward [eq. 4.3, 4.4, 4.9] ---
     latent_stack: int = 5
     """latents the policy sees, newest last [4.1.1 time-stacking]; thesis 3 (5 measured better, README)"""
-    latent_stride: int = 1
-    """decisions between two stacked latents (1: consecutive, the thesis's)"""
     w1: float = 1.0
     """w1 of eq. 4.9: weight of the goal-discovery (novelty) term"""
     alpha: float = 0.1
@@ -600,7 +598,7 @@ def validate_args(args: Args) -> Optional[str]:
         return f"--vector-env must be 'async' or 'sync', got {args.vector_env!r}"
     positive = {"action_repeat", "num_envs", "total_timesteps", "latent_dim", "vae_batch_size", "vae_buffer_size",
                 "num_goals", "goal_refresh_every", "kmeans_sample", "kmeans_iters", "goal_horizon",
-                "competence_window", "latent_stack", "latent_stride", "novelty_k", "novelty_memory", "num_steps", "num_minibatches",
+                "competence_window", "latent_stack", "novelty_k", "novelty_memory", "num_steps", "num_minibatches",
                 "update_epochs", "hidden_size", "eval_episodes", "learning_rate", "vae_lr", "state_decoder_std"}
     for field in dataclasses.fields(args):
         value = getattr(args, field.name)
@@ -738,12 +736,11 @@ def main(args: Args) -> dict:
         return ((z - mean) / std).clamp(-10, 10)
 
     def policy_input(latent_stack: torch.Tensor, goal_latent: torch.Tensor) -> torch.Tensor:
-        """[z_{t-(K-1)s}, ..., z_{t-s}, z_t, z_goal] (K = --latent-stack, s = --latent-stride), each standardised
-        by the running latent statistics; `latent_stack` holds every latent of the last (K-1)s+1 decisions."""
+        """[z_{t-K+1}, ..., z_t, z_goal], each standardised by the running latent statistics."""
         # Without goal conditioning the goal slot is zeros: its weights get no gradient, same as removing it,
         # and the network and its random init stay the same as the full method's.
         goal_part = normalise_latent(goal_latent) if args.goal_conditioned else torch.zeros_like(goal_latent)
-        return torch.cat([normalise_latent(latent_stack[:, :: args.latent_stride]).flatten(1), goal_part], dim=1)
+        return torch.cat([normalise_latent(latent_stack).flatten(1), goal_part], dim=1)
 
     def vae_batch_weight(batch: torch.Tensor):
         """Per-pixel weights of the reconstruction term (--foreground-weight), or None: the thesis's loss."""
@@ -784,7 +781,7 @@ def main(args: Args) -> dict:
         log_goal_images(writer, vae, goal_space, competence, latents, frames, args, global_step, image_dir)
 
     def start_stack(z: torch.Tensor) -> torch.Tensor:
-        return z[:, None, :].repeat(1, (args.latent_stack - 1) * args.latent_stride + 1, 1)
+        return z[:, None, :].repeat(1, args.latent_stack, 1)
 
     # --- evaluation [4.6.3 step 7]: mean action, conditioned on the task goal -------------------
     @torch.no_grad()
