@@ -157,12 +157,12 @@ def test_velocity_probe_reads_velocities_off_a_stack(tmp_path):
     result = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     line, edge_line = result.stdout.strip().splitlines()[-2:]
-    match = re.search(r"step=4321: 4 episodes \(500 decisions, action repeat 8, stack 3\), held-out R\^2 \| latent stack "
-                      r"cart-vel/pole-vel (\S+)/(\S+) \| true-position stack (\S+)/(\S+) \| with noise std 0.1 (\S+)/(\S+) \| "
-                      r"newest latent cos/sin/cart (\S+)/(\S+)/(\S+)", line)
+    match = re.search(rf"step=4321: 4 episodes \(500 decisions, action repeat 8, stack {args.latent_stack}\), "
+                      r"held-out R\^2 \| latent stack cart-vel/pole-vel (\S+)/(\S+) \| true-position stack (\S+)/(\S+) \| "
+                      r"with noise std 0.1 (\S+)/(\S+) \| newest latent cos/sin/cart (\S+)/(\S+)/(\S+)", line)
     assert match, line
     latent_cart, latent_pole, true_cart, true_pole, *_ = map(float, match.groups())
-    # three positions a decision apart fix both velocities (finite differences): a misaligned stack or target fails
+    # stacked positions a decision apart fix both velocities (finite differences): a misaligned stack or target fails
     assert true_cart > 0.85 and true_pole > 0.85, line
     # an untrained encoder's latents carry far less of the pole's motion than the true positions do
     assert latent_pole < true_pole - 0.2, line
