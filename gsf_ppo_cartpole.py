@@ -748,7 +748,8 @@ def main(args: Args) -> dict:
             # standardised on its own scale it is as large as they are, so a small network reads it at once.
             deltas = latent_stack[:, 1:] - latent_stack[:, :-1]
             mean = torch.as_tensor(delta_rms.mean, device=device, dtype=torch.float32)
-            std = torch.as_tensor(np.sqrt(delta_rms.var + 1e-8), device=device, dtype=torch.float32)
+            # one scale for all dimensions: the nearly unused ones keep their small differences small
+            std = torch.as_tensor(np.sqrt(delta_rms.var.mean() + 1e-8), device=device, dtype=torch.float32)
             deltas = ((deltas - mean) / std).clamp(-10, 10)
             return torch.cat([normalise_latent(latent_stack[:, -1]), deltas.flatten(1), goal_part], dim=1)
         return torch.cat([normalise_latent(latent_stack).flatten(1), goal_part], dim=1)
