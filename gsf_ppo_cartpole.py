@@ -90,6 +90,8 @@ class Args:
     action_repeat: int = 8
     """control steps per decision, rewards summed [4.6.3]; thesis 2: 3 stacked frames then barely show velocity"""
     edges: bool = False
+    frame_pair: bool = False
+    """VAE input: the frame and the one a decision earlier, stacked as channels [4.1.1 time-stacking]"""
     """append a Canny edge map as a 4th channel [4.1.1 feature extraction]"""
     num_envs: int = 4
     """parallel environments"""
@@ -688,7 +690,7 @@ def main(args: Args) -> dict:
 
     # --- environments -------------------------------------------------------------------------
     env_kwargs = dict(obs_type=args.obs_type, action_repeat=args.action_repeat, render_quality=args.render_quality,
-                      edges=args.edges)
+                      edges=args.edges, frame_pair=args.frame_pair)
     envs = make_vector_env(DOMAIN, TASK, args.num_envs, args.vector_env, task_metrics, **env_kwargs)
     eval_envs = make_vector_env(DOMAIN, TASK, args.eval_episodes, "sync", task_metrics, **env_kwargs)
     obs_shape = envs.single_observation_space.shape
