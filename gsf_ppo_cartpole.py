@@ -90,8 +90,6 @@ class Args:
     action_repeat: int = 8
     """control steps per decision, rewards summed [4.6.3]; thesis 2: 3 stacked frames then barely show velocity"""
     edges: bool = False
-    frame_pair: bool = False
-    """VAE input: the frame and the one a decision earlier, stacked as channels [4.1.1 time-stacking]"""
     """append a Canny edge map as a 4th channel [4.1.1 feature extraction]"""
     num_envs: int = 4
     """parallel environments"""
@@ -145,8 +143,6 @@ class Args:
     # --- intrinsic reward [eq. 4.3, 4.4, 4.9] ---
     latent_stack: int = 5
     """latents the policy sees, newest last [4.1.1 time-stacking]; thesis 3 (5 measured better, README)"""
-    latent_deltas: bool = False
-    """feed the policy the newest latent and the stack's consecutive differences, each standardised on its own"""
     w1: float = 1.0
     """w1 of eq. 4.9: weight of the goal-discovery (novelty) term"""
     alpha: float = 0.1
@@ -690,7 +686,7 @@ def main(args: Args) -> dict:
 
     # --- environments -------------------------------------------------------------------------
     env_kwargs = dict(obs_type=args.obs_type, action_repeat=args.action_repeat, render_quality=args.render_quality,
-                      edges=args.edges, frame_pair=args.frame_pair)
+                      edges=args.edges)
     envs = make_vector_env(DOMAIN, TASK, args.num_envs, args.vector_env, task_metrics, **env_kwargs)
     eval_envs = make_vector_env(DOMAIN, TASK, args.eval_episodes, "sync", task_metrics, **env_kwargs)
     obs_shape = envs.single_observation_space.shape
@@ -715,7 +711,6 @@ def main(args: Args) -> dict:
     # Normalisers, all saved with the model so a loaded agent evaluates as it trained.
     obs_rms = RunningMeanStd(shape=obs_shape)  # state/position modes: VAE inputs
     latent_rms = RunningMeanStd(shape=(args.latent_dim,))  # policy inputs
-    delta_rms = RunningMeanStd(shape=(args.latent_dim,))  # --latent-deltas: z_t - z_{t-1}
     novelty_rms = RunningMeanStd(shape=())  # novelty scale
     distance_rms = RunningMeanStd(shape=())  # goal-distance scale
     return_rms = RunningMeanStd(shape=())  # reward scale (std of the discounted return)
@@ -745,15 +740,6 @@ def main(args: Args) -> dict:
         # Without goal conditioning the goal slot is zeros: its weights get no gradient, same as removing it,
         # and the network and its random init stay the same as the full method's.
         goal_part = normalise_latent(goal_latent) if args.goal_conditioned else torch.zeros_like(goal_latent)
-        if args.latent_deltas:
-            # A velocity is a difference of two latents a decision apart, small beside the latents themselves;
-            # standardised on its own scale it is as large as they are, so a small network reads it at once.
-            deltas = latent_stack[:, 1:] - latent_stack[:, :-1]
-            mean = torch.as_tensor(delta_rms.mean, device=device, dtype=torch.float32)
-            # one scale for all dimensions: the nearly unused ones keep their small differences small
-            std = torch.as_tensor(np.sqrt(delta_rms.var.mean() + 1e-8), device=device, dtype=torch.float32)
-            deltas = ((deltas - mean) / std).clamp(-10, 10)
-            return torch.cat([normalise_latent(latent_stack[:, -1]), deltas.flatten(1), goal_part], dim=1)
         return torch.cat([normalise_latent(latent_stack).flatten(1), goal_part], dim=1)
 
     def vae_batch_weight(batch: torch.Tensor):
@@ -859,7 +845,7 @@ def main(args: Args) -> dict:
         competence.load_state_dict(checkpoint["competence"])
         novelty_memory.load_state_dict(checkpoint["novelty_memory"])
         for rms, name in [(obs_rms, "obs"), (latent_rms, "latent"), (novelty_rms, "novelty"),
-                          (distance_rms, "distance"), (return_rms, "return"), (delta_rms, "delta")]:
+                          (distance_rms, "distance"), (return_rms, "return")]:
             load_rms(rms, checkpoint["normalisers"][name])
         discounted_return = checkpoint["discounted_return"]
         global_step, iteration, eval_index = checkpoint["global_step"], checkpoint["iteration"], checkpoint["eval_index"]
@@ -952,7 +938,7 @@ def main(args: Args) -> dict:
             "competence": competence.state_dict(), "novelty_memory": novelty_memory.state_dict(),
             "normalisers": {name: rms_state(rms) for name, rms in [
                 ("obs", obs_rms), ("latent", latent_rms), ("novelty", novelty_rms),
-                ("distance", distance_rms), ("return", return_rms), ("delta", delta_rms)]},
+                ("distance", distance_rms), ("return", return_rms)]},
             "discounted_return": discounted_return,
             "carry": {
                 "env_snapshots": env_snapshots(envs),
@@ -988,7 +974,6 @@ def main(args: Args) -> dict:
     logprobs = torch.zeros((T, N), device=device)
     values = torch.zeros((T, N), device=device)
     next_latents = torch.zeros((T, N, args.latent_dim), device=device)
-    step_deltas = torch.zeros((T, N, args.latent_dim), device=device)
     step_goals = np.zeros((T, N), dtype=np.int64)
     step_lp = np.zeros((T, N), dtype=np.float32)
     task_rewards = np.zeros((T, N), dtype=np.float32)
@@ -1037,7 +1022,6 @@ def main(args: Args) -> dict:
                 z_all = encode(np.concatenate([real_next_obs, obs[done]]) if done.any() else real_next_obs)
             z_next = z_all[:N]
             next_latents[t], task_rewards[t], dones[t], truncations[t] = z_next, reward, done, truncated & ~terminated
-            step_deltas[t] = z_next - latent_stack[:, -1]  # within one episode: z_next is the real next frame's
             targets = probe_targets(step_metrics(info, done))
             if step_probe_targets is None:
                 step_probe_targets = np.zeros((T, *targets.shape), dtype=np.float32)
@@ -1083,7 +1067,6 @@ def main(args: Args) -> dict:
         return_rms.update(returns_seen.ravel())
         rewards = torch.as_tensor(total_reward / np.sqrt(return_rms.var + 1e-8), dtype=torch.float32, device=device)
         latent_rms.update(z_flat.cpu().numpy())
-        delta_rms.update(step_deltas.reshape(-1, args.latent_dim).cpu().numpy())
 
         # --- GAE; a time-limit cut bootstraps from V(last state), it is not an end -------------
         with timer("ppo_update"), torch.no_grad():

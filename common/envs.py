@@ -71,7 +71,6 @@ class DMCEnv(gym.Env):
         camera_id: int = 0,
         render_quality: str = "fast",
         edges: bool = False,
-        frame_pair: bool = False,
         metrics_fn: MetricsFn | None = None,
     ):
         if obs_type not in ("pixels", "state", "position"):
@@ -87,14 +86,13 @@ class DMCEnv(gym.Env):
         self.obs_type, self.action_repeat, self.edges = obs_type, action_repeat, edges
         self.image_size, self.camera_id, self.render_quality = image_size, camera_id, render_quality
         self.metrics_fn = metrics_fn
-        self.frame_pair, self._previous_frame = frame_pair, None
         self._camera = None
         self._control_steps = 0
 
         spec = self._env.action_spec()
         self.action_space = gym.spaces.Box(spec.minimum.astype(np.float32), spec.maximum.astype(np.float32))
         if obs_type == "pixels":
-            channels = (4 if edges else 3) * (2 if frame_pair else 1)
+            channels = 4 if edges else 3
             self.observation_space = gym.spaces.Box(0, 255, (channels, image_size, image_size), np.uint8)
         else:
             dim = sum(int(np.prod(v.shape)) for k, v in self._env.observation_spec().items() if self._keeps(k))
@@ -133,13 +131,7 @@ class DMCEnv(gym.Env):
 
             # Thesis 4.1.1 "feature extraction": an edge map as a fourth channel.
             channels.append(cv2.Canny(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY), 50, 150)[..., None])
-        frame = np.concatenate(channels, axis=-1)
-        if self.frame_pair:
-            # Thesis 4.1.1 time-stacking of frames: the newest first, then the one a decision earlier.
-            previous = frame if self._previous_frame is None or self._control_steps == 0 else self._previous_frame
-            self._previous_frame = frame
-            frame = np.concatenate([frame, previous], axis=-1)
-        return np.ascontiguousarray(frame.transpose(2, 0, 1))
+        return np.ascontiguousarray(np.concatenate(channels, axis=-1).transpose(2, 0, 1))
 
     def _keeps(self, key: str) -> bool:
         """Which entries of DMC's observation dict the vector holds: all, or all but velocities."""
