@@ -192,6 +192,55 @@ def test_velocity_probe_reads_velocities_off_a_stack(tmp_path):
     assert refused.returncode != 0 and "not an RGB pixel run" in refused.stderr
 
 
+def test_goal_sweep_feeds_each_goal_and_zeros(tmp_path):
+    import torch
+
+    import gsf_ppo_cartpole as gsf
+    from common.checkpoint import save_checkpoint
+
+    args = gsf.Args(hidden_size=64, num_goals=3)
+    stack_dim = args.latent_stack * args.latent_dim
+    torch.manual_seed(0)
+    vae = gsf.PixelVAE(3, args.latent_dim)
+    latent = {"mean": np.zeros(args.latent_dim), "var": np.ones(args.latent_dim), "count": 1.0}
+    goal_space = {"centroids": 3 * torch.randn(args.num_goals, args.latent_dim), "radius": torch.full((3,), 1e3),
+                  "task_goal": 1}
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONWARNINGS="ignore")
+    outputs = {}
+    for name in ("blind", "steered"):
+        agent = gsf.Agent(stack_dim + args.latent_dim, 1, 64)
+        with torch.no_grad():
+            first, last = agent.actor_mean[0], agent.actor_mean[-1]
+            if name == "blind":  # an actor that ignores the goal slot: every row must play the same episodes
+                first.weight[:, stack_dim:] = 0
+            else:  # an actor driven by the goal slot alone, its actions inside the bounds (-1, 1)
+                first.weight[:, :stack_dim] = 0
+                last.weight.mul_(50)
+        path = tmp_path / f"{name}.ckpt"
+        save_checkpoint({"args": dataclasses.asdict(args), "global_step": 99, "vae": vae.state_dict(),
+                         "agent": agent.state_dict(), "normalisers": {"latent": latent}, "goal_space": goal_space},
+                        str(path))
+        result = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "goal_sweep.py"), "--checkpoint",
+                                 str(path), "--episodes", "1"], capture_output=True, text=True, env=env, cwd=ROOT,
+                                timeout=600)
+        assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+        lines = result.stdout.strip().splitlines()
+        assert lines[0].endswith("step=99: 3 goals x 1 episodes, mean action"), lines[0]
+        assert [line.split(" | ")[0].strip() for line in lines[1:5]] == ["goal  0", "goal  1 (task)", "goal  2", "zeros"]
+        # every decision lies inside the radius of 1e3, whatever the goal
+        assert all("in the task goal's  100%" in line for line in lines[1:5]), lines
+        assert lines[5].startswith("summary | time in a goal's radius when given it 100.0%, when given another goal "
+                                   "100.0% | return over goals "), lines[5]
+        outputs[name] = [float(re.search(r"return +(\S+)", line).group(1)) for line in lines[1:5]]
+    assert len(set(outputs["blind"])) == 1, outputs  # the goal slot is all that differs between rows
+    assert len(set(outputs["steered"][:3])) == 3, outputs  # and it is fed: each goal plays a different episode
+    state = tmp_path / "state.ckpt"
+    save_checkpoint({"args": dataclasses.asdict(gsf.Args(obs_type="state")), "global_step": 1}, str(state))
+    refused = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "goal_sweep.py"), "--checkpoint",
+                              str(state)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert refused.returncode != 0 and "not an RGB pixel run" in refused.stderr
+
+
 def test_velocity_probe_frame_edge_is_where_the_cart_leaves_the_picture():
     from benchmarks.velocity_probe import FRAME_EDGE
     from common.envs import DMCEnv
