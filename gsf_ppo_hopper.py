@@ -13,8 +13,9 @@ Run:  python gsf_ppo_hopper.py                      # pixels, 1M env steps
 Choices this file makes where the thesis is silent (each is a flag):
   * Goals: 16 k-means centroids, refreshed every 20k env steps, warm-started from the previous
     centroids so goal i stays goal i; reach radius = median member distance to the centroid.
-  * An attempt at a goal ends when the latent enters its radius (success), after
-    --goal-horizon decisions, or at the episode's end (failure).
+  * An attempt at a goal lasts --goal-horizon decisions or to the episode's end, and succeeds if
+    the latent enters the goal's radius on the way; the goal is kept after it is reached, so the
+    policy also learns to stay there (--end-attempt-on-reach: the next goal at once).
   * Rewards are normalised by a running std of the discounted return (as CleanRL's
     NormalizeReward), computed here because the reward is built in this file, not by the env.
   * DMC episodes are cut at 1000 steps, never ended: the cut bootstraps from V(last state).
@@ -132,9 +133,11 @@ class Args:
     kmeans_iters: int = 25
     """Lloyd iterations per refresh"""
     goal_horizon: int = 50
-    """decisions an attempt at a goal may take before it counts as a failure"""
+    """decisions an attempt at a goal lasts; it fails unless the goal is reached within them"""
     goal_epsilon: float = 0.2
     """probability mass spread uniformly over goals; the rest follows learning progress (1: uniform sampling)"""
+    end_attempt_on_reach: bool = False
+    """pick the next goal as soon as this one is reached, not at the horizon (SPEC 4; README: Results)"""
     goal_conditioned: bool = True
     """the policy sees the goal latent; --no-goal-conditioned feeds it zeros instead (ablation)"""
     competence_window: int = 10
@@ -907,6 +910,7 @@ def main(args: Args) -> dict:
         latent_stack = start_stack(z)
         goals = competence.sample_goals(args.num_envs, args.goal_epsilon, rng)
         goal_steps = np.zeros(args.num_envs, dtype=np.int64)
+        goal_reached = np.zeros(args.num_envs, dtype=bool)
         next_checkpoint_step = global_step + args.checkpoint_every if args.checkpoint_every else None
         next_eval_step = global_step + args.eval_every if args.eval_every else None
     else:
@@ -914,6 +918,7 @@ def main(args: Args) -> dict:
         restore_env_snapshots(envs, carry["env_snapshots"])
         envs.episode_returns, envs.episode_lengths = carry["episode_returns"], carry["episode_lengths"]
         obs, latent_stack, goals, goal_steps = carry["obs"], carry["latent_stack"].to(device), carry["goals"], carry["goal_steps"]
+        goal_reached = carry.get("goal_reached", np.zeros(args.num_envs, dtype=bool))  # absent: an older checkpoint
         last_refresh_step, next_checkpoint_step, next_eval_step = (
             carry["last_refresh_step"], carry["next_checkpoint_step"], carry["next_eval_step"])
         random.setstate(carry["python_rng"])
@@ -940,6 +945,7 @@ def main(args: Args) -> dict:
                 "env_snapshots": env_snapshots(envs),
                 "episode_returns": envs.episode_returns, "episode_lengths": envs.episode_lengths,
                 "obs": obs, "latent_stack": latent_stack.cpu(), "goals": goals, "goal_steps": goal_steps,
+                "goal_reached": goal_reached,
                 "last_refresh_step": last_refresh_step, "next_checkpoint_step": next_checkpoint_step,
                 "next_eval_step": next_eval_step,
                 "python_rng": random.getstate(), "numpy_global_rng": np.random.get_state(),
@@ -1023,19 +1029,25 @@ def main(args: Args) -> dict:
                 step_probe_targets = np.zeros((T, *targets.shape), dtype=np.float32)
             step_probe_targets[t] = targets
 
-            # Goal attempts [4.3.3]: success when z' enters the goal's radius within the horizon.
+            # Goal attempts [4.3.3, SPEC 4-5]: success when z' enters the goal's radius within the horizon; the
+            # next goal is picked at the horizon or the episode's end (or, --end-attempt-on-reach, on reaching).
             reached = ((z_next - centroids[goals]).norm(dim=1) <= radius[goals]).cpu().numpy()
             goal_steps += 1
             new_stack = torch.cat([latent_stack[:, 1:], z_next[:, None]], dim=1)
             for i in np.flatnonzero(truncations[t]):
                 final_inputs[(t, i)] = policy_input(new_stack[i : i + 1], centroids[goals[i : i + 1]])
-            attempt_over = reached | (goal_steps >= args.goal_horizon) | done
+            first_reach = reached & ~goal_reached
+            goal_reached |= reached
+            attempt_over = (goal_steps >= args.goal_horizon) | done
+            if args.end_attempt_on_reach:
+                attempt_over |= reached
             for i in np.flatnonzero(attempt_over):
-                competence.record(int(goals[i]), bool(reached[i]))
-            attempts, reached_count = attempts + int(attempt_over.sum()), reached_count + int(reached.sum())
+                competence.record(int(goals[i]), bool(goal_reached[i]))
+            attempts, reached_count = attempts + int(attempt_over.sum()), reached_count + int(first_reach.sum())
             if attempt_over.any():
                 goals[attempt_over] = competence.sample_goals(int(attempt_over.sum()), args.goal_epsilon, rng)
                 goal_steps[attempt_over] = 0
+                goal_reached[attempt_over] = False
             if done.any():
                 new_stack[done] = start_stack(z_all[N:])
             latent_stack = new_stack

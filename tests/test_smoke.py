@@ -217,6 +217,27 @@ def test_no_goal_conditioning_cuts_the_goal_out_of_the_policy(tmp_path, goal_con
         assert (goal_columns.abs().sum() > 0) == goal_conditioned, first_layer
 
 
+@pytest.mark.parametrize("end_on_reach", [False, True])
+def test_a_goal_is_kept_to_the_horizon_unless_end_attempt_on_reach(tmp_path, end_on_reach):
+    """With a horizon longer than an episode, an attempt ends only with its episode (SPEC 4: goals are picked at
+    episode start and every horizon), so the attempts recorded are the episodes played after the warm-up; with
+    --end-attempt-on-reach each reached goal ends one more."""
+    from common.checkpoint import load_checkpoint
+
+    flag = "--end-attempt-on-reach" if end_on_reach else "--no-end-attempt-on-reach"
+    run_script(tmp_path, "--obs-type", "state", "--vector-env", "sync", "--goal-horizon", "100000",
+               "--competence-window", "50", flag)
+    run_dir = only_run_dir(tmp_path)
+    history = load_checkpoint(os.path.join(run_dir, "last.ckpt"))["competence"]["history"]
+    attempts = sum(len(h) for h in history)
+    episodes = len(scalars(run_dir).Scalars("charts/episodic_return"))  # the random phase ends none (1000 steps)
+    assert episodes >= 2
+    if end_on_reach:
+        assert attempts > episodes
+    else:
+        assert attempts == episodes
+
+
 @pytest.mark.parametrize("updates", [0, 2])
 def test_vae_updates_per_rollout_zero_freezes_the_vae_after_its_warm_up(tmp_path, updates):
     """Two runs of one seed, 3000 and 4000 env steps: with 0 updates per rollout their final VAEs are
