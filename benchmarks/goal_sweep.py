@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import gsf_ppo_cartpole as gsf  # noqa: E402
-from benchmarks.velocity_probe import load_pixel_run  # noqa: E402
+from benchmarks.velocity_probe import load_pixel_run, rebuild_policy  # noqa: E402
 from common.envs import DMCEnv  # noqa: E402
 
 
@@ -35,16 +35,7 @@ def sweep(checkpoint: dict, episodes: int, seed: int) -> list:
     inside each goal's radius (decisions, goals) and whether the pole is upright (decisions,)."""
     run_args = checkpoint["args"]
     stack_size, latent_dim = run_args["latent_stack"], run_args["latent_dim"]
-    vae = gsf.PixelVAE(3, latent_dim)
-    vae.load_state_dict(checkpoint["vae"])
-    agent = gsf.Agent((stack_size + 1) * latent_dim, 1, run_args["hidden_size"])
-    agent.load_state_dict(checkpoint["agent"])
-    rms = checkpoint["normalisers"]["latent"]
-    mean = torch.as_tensor(rms["mean"], dtype=torch.float32)
-    std = torch.as_tensor(np.sqrt(rms["var"] + 1e-8), dtype=torch.float32)
-
-    def normalise(z):  # as the script's normalise_latent
-        return ((z - mean) / std).clamp(-10, 10)
+    vae, agent, normalise = rebuild_policy(checkpoint)
 
     def encode(obs):
         return vae.encode(torch.as_tensor(obs[None], dtype=torch.float32) / 255.0)[0][0]

@@ -51,10 +51,8 @@ def load_pixel_run(path: str) -> dict:
     return checkpoint
 
 
-@torch.no_grad()
-def play(checkpoint: dict, episodes: int, seed: int, mean_action: bool = False):
-    """Frames (N, 3, 64, 64), true state (N, 5: cart x, cos, sin, cart velocity, pole angular velocity) and
-    the episode index (N,) of every decision of `episodes` episodes of the run's own policy."""
+def rebuild_policy(checkpoint: dict):
+    """The run's VAE, its actor-critic and its latent standardisation (the script's normalise_latent)."""
     run_args = checkpoint["args"]
     stack_size, latent_dim = run_args["latent_stack"], run_args["latent_dim"]
     vae = gsf.PixelVAE(3, latent_dim)
@@ -65,8 +63,19 @@ def play(checkpoint: dict, episodes: int, seed: int, mean_action: bool = False):
     mean = torch.as_tensor(rms["mean"], dtype=torch.float32)
     std = torch.as_tensor(np.sqrt(rms["var"] + 1e-8), dtype=torch.float32)
 
-    def normalise(z):  # as the script's normalise_latent
+    def normalise(z):
         return ((z - mean) / std).clamp(-10, 10)
+
+    return vae, agent, normalise
+
+
+@torch.no_grad()
+def play(checkpoint: dict, episodes: int, seed: int, mean_action: bool = False):
+    """Frames (N, 3, 64, 64), true state (N, 5: cart x, cos, sin, cart velocity, pole angular velocity) and
+    the episode index (N,) of every decision of `episodes` episodes of the run's own policy."""
+    run_args = checkpoint["args"]
+    stack_size = run_args["latent_stack"]
+    vae, agent, normalise = rebuild_policy(checkpoint)
 
     goal_space = checkpoint["goal_space"]
     goal = goal_space["centroids"][goal_space["task_goal"]][None]
