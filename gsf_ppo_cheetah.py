@@ -14,8 +14,9 @@ Choices this file makes where the thesis is silent (each is a flag):
   * Goals: 16 k-means centroids, refreshed every 20k env steps, warm-started from the previous
     centroids so goal i stays goal i; reach radius = median member distance to the centroid.
   * An attempt at a goal lasts --goal-horizon decisions or to the episode's end, and succeeds if
-    the latent enters the goal's radius on the way; the goal is kept after it is reached, so the
-    policy also learns to stay there (--end-attempt-on-reach: the next goal at once).
+    the latent enters the goal's radius on the way. Here, unlike cartpole and hopper, a reached goal
+    ends its attempt and the next is picked at once: from pixels that scored higher on both seeds
+    measured (README: Results); --no-end-attempt-on-reach keeps the goal to the horizon (SPEC 4).
   * Rewards are normalised by a running std of the discounted return (as CleanRL's
     NormalizeReward), computed here because the reward is built in this file, not by the env.
   * DMC episodes are cut at 1000 steps, never ended: the cut bootstraps from V(last state).
@@ -136,8 +137,8 @@ class Args:
     """decisions an attempt at a goal lasts; it fails unless the goal is reached within them"""
     goal_epsilon: float = 0.2
     """probability mass spread uniformly over goals; the rest follows learning progress (1: uniform sampling)"""
-    end_attempt_on_reach: bool = False
-    """pick the next goal as soon as this one is reached, not at the horizon (SPEC 4; README: Results)"""
+    end_attempt_on_reach: bool = True
+    """pick the next goal as soon as this one is reached; SPEC 4 keeps it to the horizon (lower from pixels, README)"""
     goal_conditioned: bool = True
     """the policy sees the goal latent; --no-goal-conditioned feeds it zeros instead (ablation)"""
     competence_window: int = 10
