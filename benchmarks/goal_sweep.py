@@ -10,6 +10,9 @@ share of decisions whose latent lies inside the conditioned goal's reach radius 
 share inside the task goal's radius, and the share with the pole upright (cos theta > 0.9). The summary line sets the
 time spent in a goal's radius when conditioned on it beside the time spent in that same radius when conditioned on
 the other goals: a policy the goal steers spends more time in the goal it is given; one that ignores it, the same.
+It also sets the attempts that reach the goal given (the training's success test: the latent enters the goal's radius
+within `goal_horizon` decisions) beside the attempts that reach another goal: what the reach rate of a policy blind to
+its goal would be, by chance.
 About 2 minutes on 2 CPU cores for 16 goals x 3 episodes.
 """
 
@@ -48,7 +51,7 @@ def sweep(checkpoint: dict, episodes: int, seed: int) -> list:
     for condition in range(len(centroids) + 1):
         # the goal slot as policy_input fills it: the standardised centroid, or zeros (the ablation's input)
         goal_input = normalise(centroids[condition][None]) if condition < len(centroids) else torch.zeros(1, latent_dim)
-        returns, inside, upright = [], [], []
+        returns, inside, upright, episode_of = [], [], [], []
         for episode in range(episodes):
             obs, _ = env.reset(seed=seed + episode)
             z = encode(obs)
@@ -63,10 +66,22 @@ def sweep(checkpoint: dict, episodes: int, seed: int) -> list:
                 stack = torch.cat([stack[:, 1:], z[None, None]], dim=1)
                 inside.append(((z - centroids).norm(dim=1) <= radius).numpy())
                 upright.append(np.cos(env.physics.named.data.qpos["hinge_1"][0]) > 0.9)
+                episode_of.append(episode)
             returns.append(episode_return)
-        rows.append({"returns": np.array(returns), "inside": np.array(inside), "upright": np.array(upright)})
+        rows.append({"returns": np.array(returns), "inside": np.array(inside), "upright": np.array(upright),
+                     "episode": np.array(episode_of)})
     env.close()
     return rows
+
+
+def attempt_success(row: dict, goal: int, horizon: int) -> float:
+    """Share of attempts at `goal` that succeed by the training's test (4.3.3): each episode cut into windows of
+    `horizon` decisions from its start, an attempt succeeds if the latent enters the goal's radius in its window."""
+    hits = []
+    for episode in np.unique(row["episode"]):
+        inside = row["inside"][row["episode"] == episode, goal]
+        hits += [inside[start : start + horizon].any() for start in range(0, len(inside), horizon)]
+    return float(np.mean(hits))
 
 
 def main():
@@ -96,11 +111,19 @@ def main():
     occupancy = np.stack([row["inside"].mean(0) for row in rows[:num_goals]])
     given = float(np.mean(np.diag(occupancy)))
     others = float(np.mean([np.delete(occupancy[:, g], g).mean() for g in range(num_goals)]))
+    # success[c, g]: attempts at goal g that would succeed while the policy is conditioned on goal c. A policy
+    # that ignores its goal succeeds as often at the goal it is given as at any other: the training's reach rate
+    # is then what chance gives.
+    horizon = checkpoint["args"]["goal_horizon"]
+    success = np.array([[attempt_success(row, g, horizon) for g in range(num_goals)] for row in rows[:num_goals]])
+    success_given = float(np.mean(np.diag(success)))
+    success_others = float(np.mean(success[~np.eye(num_goals, dtype=bool)]))
     goal_returns = np.array([row["returns"].mean() for row in rows[:num_goals]])
     print(f"summary | time in a goal's radius when given it {100 * given:.1f}%, when given another goal "
           f"{100 * others:.1f}% | return over goals {goal_returns.min():.1f}-{goal_returns.max():.1f} "
           f"(task goal {goal_returns[task_goal]:.1f}, zeros {rows[-1]['returns'].mean():.1f}) | "
-          f"{time.time() - start:.0f} s", flush=True)
+          f"attempts ({horizon} decisions) reaching the goal given {100 * success_given:.1f}%, another goal "
+          f"{100 * success_others:.1f}% | {time.time() - start:.0f} s", flush=True)
 
 
 if __name__ == "__main__":

@@ -231,6 +231,7 @@ def test_goal_sweep_feeds_each_goal_and_zeros(tmp_path):
         assert all("in the task goal's  100%" in line for line in lines[1:5]), lines
         assert lines[5].startswith("summary | time in a goal's radius when given it 100.0%, when given another goal "
                                    "100.0% | return over goals "), lines[5]
+        assert f"attempts ({args.goal_horizon} decisions) reaching the goal given 100.0%, another goal 100.0%" in lines[5]
         outputs[name] = [float(re.search(r"return +(\S+)", line).group(1)) for line in lines[1:5]]
     assert len(set(outputs["blind"])) == 1, outputs  # the goal slot is all that differs between rows
     assert len(set(outputs["steered"][:3])) == 3, outputs  # and it is fed: each goal plays a different episode
@@ -239,6 +240,20 @@ def test_goal_sweep_feeds_each_goal_and_zeros(tmp_path):
     refused = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "goal_sweep.py"), "--checkpoint",
                               str(state)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert refused.returncode != 0 and "not an RGB pixel run" in refused.stderr
+
+
+def test_goal_sweep_attempts_are_windows_of_the_horizon_within_each_episode():
+    from benchmarks.goal_sweep import attempt_success
+
+    # two episodes of 5 and 3 decisions, goal 1 entered at decision 3 of the first and decision 0 of the second
+    inside = np.zeros((8, 2), dtype=bool)
+    inside[3, 1] = inside[5, 1] = True
+    row = {"inside": inside, "episode": np.array([0, 0, 0, 0, 0, 1, 1, 1])}
+    # horizon 2: windows [0, 1] [2, 3] [4] | [0, 1] [2] -> hits in the 2nd and the 4th of 5
+    assert attempt_success(row, 1, 2) == 2 / 5
+    # horizon 4: [0-3] [4] | [0-2] -> a window never spans two episodes
+    assert attempt_success(row, 1, 4) == 2 / 3
+    assert attempt_success(row, 0, 2) == 0.0
 
 
 def test_velocity_probe_frame_edge_is_where_the_cart_leaves_the_picture():
