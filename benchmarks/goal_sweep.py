@@ -84,6 +84,13 @@ def attempt_success(row: dict, goal: int, horizon: int) -> float:
     return float(np.mean(hits))
 
 
+def given_and_other(matrix: np.ndarray) -> tuple:
+    """Mean of matrix[c, g] over c == g (the goal given) and over c != g (another goal given), where row c is the
+    goal the policy is conditioned on and column g the goal measured."""
+    off_diagonal = ~np.eye(len(matrix), dtype=bool)
+    return float(np.mean(np.diag(matrix))), float(np.mean(matrix[off_diagonal]))
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", required=True, help="a gsf_ppo_cartpole.py pixel run's checkpoint (its policy plays)")
@@ -109,15 +116,13 @@ def main():
               f"pole upright {100 * row['upright'].mean():4.0f}%", flush=True)
     # occupancy[c, g]: share of decisions inside goal g's radius while conditioned on goal c
     occupancy = np.stack([row["inside"].mean(0) for row in rows[:num_goals]])
-    given = float(np.mean(np.diag(occupancy)))
-    others = float(np.mean([np.delete(occupancy[:, g], g).mean() for g in range(num_goals)]))
+    given, others = given_and_other(occupancy)
     # success[c, g]: attempts at goal g that would succeed while the policy is conditioned on goal c. A policy
     # that ignores its goal succeeds as often at the goal it is given as at any other: the training's reach rate
     # is then what chance gives.
     horizon = checkpoint["args"]["goal_horizon"]
     success = np.array([[attempt_success(row, g, horizon) for g in range(num_goals)] for row in rows[:num_goals]])
-    success_given = float(np.mean(np.diag(success)))
-    success_others = float(np.mean(success[~np.eye(num_goals, dtype=bool)]))
+    success_given, success_others = given_and_other(success)
     goal_returns = np.array([row["returns"].mean() for row in rows[:num_goals]])
     print(f"summary | time in a goal's radius when given it {100 * given:.1f}%, when given another goal "
           f"{100 * others:.1f}% | return over goals {goal_returns.min():.1f}-{goal_returns.max():.1f} "

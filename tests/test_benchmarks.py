@@ -256,6 +256,17 @@ def test_goal_sweep_attempts_are_windows_of_the_horizon_within_each_episode():
     assert attempt_success(row, 0, 2) == 0.0
 
 
+def test_goal_sweep_summary_sets_the_goal_given_apart_from_the_others():
+    from benchmarks.goal_sweep import given_and_other
+
+    # rows: the goal the policy is given; columns: the goal measured. A swap of rows and columns keeps the
+    # diagonal, so the off-diagonal entries differ in each direction.
+    matrix = np.array([[0.9, 0.1, 0.3], [0.2, 0.6, 0.0], [0.5, 0.4, 0.3]])
+    given, other = given_and_other(matrix)
+    assert given == pytest.approx(0.6)  # (0.9 + 0.6 + 0.3) / 3
+    assert other == pytest.approx(0.25)  # (0.1 + 0.3 + 0.2 + 0.0 + 0.5 + 0.4) / 6
+
+
 def test_velocity_probe_frame_edge_is_where_the_cart_leaves_the_picture():
     from benchmarks.velocity_probe import FRAME_EDGE
     from common.envs import DMCEnv
