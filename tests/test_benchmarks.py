@@ -259,8 +259,8 @@ def test_goal_sweep_attempts_are_windows_of_the_horizon_within_each_episode():
 def test_goal_sweep_summary_sets_the_goal_given_apart_from_the_others():
     from benchmarks.goal_sweep import given_and_other
 
-    # rows: the goal the policy is given; columns: the goal measured. A swap of rows and columns keeps the
-    # diagonal, so the off-diagonal entries differ in each direction.
+    # rows: the goal the policy is given; columns: the goal measured. The two means differ, so a summary that
+    # swapped "given" and "another goal" fails here.
     matrix = np.array([[0.9, 0.1, 0.3], [0.2, 0.6, 0.0], [0.5, 0.4, 0.3]])
     given, other = given_and_other(matrix)
     assert given == pytest.approx(0.6)  # (0.9 + 0.6 + 0.3) / 3
