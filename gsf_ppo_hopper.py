@@ -140,8 +140,6 @@ class Args:
     """pick the next goal as soon as this one is reached, not at the horizon (SPEC 4; README: Results)"""
     goal_conditioned: bool = True
     """the policy sees the goal latent; --no-goal-conditioned feeds it zeros instead (ablation)"""
-    critic_reads_goal: bool = True
-    """the critic sees the goal latent too; --no-critic-reads-goal: zeros in its goal slot, the actor still reads it"""
     competence_window: int = 10
     """attempts per window of C(g); LP(g) = |C(last window) - C(window before)| (eq. 4.5)"""
 
@@ -555,10 +553,9 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
 
 
 class Agent(nn.Module):
-    """pi(a | z_{t-K+1..t}, z_goal) and V(z_{t-K+1..t}, z_goal): Gaussian actions. With critic_blind_dims > 0 the
-    critic reads zeros in place of the input's last critic_blind_dims entries (the goal slot): V(z_{t-K+1..t})."""
+    """pi(a | z_{t-K+1..t}, z_goal) and V(z_{t-K+1..t}, z_goal): Gaussian actions."""
 
-    def __init__(self, input_dim: int, action_dim: int, hidden: int, critic_blind_dims: int = 0):
+    def __init__(self, input_dim: int, action_dim: int, hidden: int):
         super().__init__()
         self.critic = nn.Sequential(
             layer_init(nn.Linear(input_dim, hidden)), nn.Tanh(),
@@ -571,20 +568,16 @@ class Agent(nn.Module):
             layer_init(nn.Linear(hidden, action_dim), std=0.01),
         )
         self.actor_logstd = nn.Parameter(torch.zeros(1, action_dim))
-        # 1 on the inputs the critic reads, 0 on those it is blind to; a constant of the flags, so not checkpointed.
-        critic_view = torch.ones(input_dim)
-        critic_view[input_dim - critic_blind_dims :] = 0.0
-        self.register_buffer("critic_view", critic_view, persistent=False)
 
     def get_value(self, x):
-        return self.critic(x * self.critic_view)
+        return self.critic(x)
 
     def get_action_and_value(self, x, action=None):
         mean = self.actor_mean(x)
         dist = Normal(mean, self.actor_logstd.expand_as(mean).exp())
         if action is None:
             action = dist.sample()
-        return action, dist.log_prob(action).sum(1), dist.entropy().sum(1), self.get_value(x)
+        return action, dist.log_prob(action).sum(1), dist.entropy().sum(1), self.critic(x)
 
 
 # === end shared ===
@@ -707,10 +700,7 @@ def main(args: Args) -> dict:
         vae = StateVAE(obs_shape[0], args.latent_dim, args.state_decoder_std).to(device)
     vae_optimizer = torch.optim.Adam(vae.parameters(), lr=args.vae_lr)
     policy_input_dim = (args.latent_stack + 1) * args.latent_dim
-    # --no-critic-reads-goal: the actor still reads its goal, the critic estimates the return from the stack alone,
-    # averaged over the goals it may be given (README: Ablations, "Which network's goal input costs").
-    critic_blind_dims = 0 if args.critic_reads_goal else args.latent_dim
-    agent = Agent(policy_input_dim, action_dim, args.hidden_size, critic_blind_dims).to(device)
+    agent = Agent(policy_input_dim, action_dim, args.hidden_size).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
 
     buffer = FrameBuffer(args.vae_buffer_size, obs_shape, np.uint8 if args.obs_type == "pixels" else np.float32)

@@ -197,28 +197,24 @@ def test_corrupted_checkpoint_is_refused(tmp_path):
     assert result.returncode == 2 and "truncated" in result.stderr and "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("flags, actor_reads, critic_reads", [
-    ((), True, False),  # cartpole's defaults: the actor reads its goal, the critic does not
-    (("--critic-reads-goal",), True, True),
-    (("--no-goal-conditioned",), False, False),  # ablation: zeros in the goal slot for both
-])
-def test_the_goal_slot_gets_a_gradient_only_in_the_networks_that_read_it(tmp_path, flags, actor_reads, critic_reads):
-    """A first layer's goal columns that the network does not read never get a gradient, so Adam's second moment for
-    them stays exactly 0; where it reads them, it does not."""
+@pytest.mark.parametrize("goal_conditioned", [True, False])
+def test_no_goal_conditioning_cuts_the_goal_out_of_the_policy(tmp_path, goal_conditioned):
+    """--no-goal-conditioned (ablation): the first layers' goal columns never get a gradient, so Adam's
+    second moment for them stays exactly 0; with goal conditioning it does not."""
     sys.path.insert(0, ROOT)
     from common.checkpoint import load_checkpoint
 
-    run_script(tmp_path, "--obs-type", "state", "--vector-env", "sync", "--total-timesteps", "2000", *flags)
+    flag = "--goal-conditioned" if goal_conditioned else "--no-goal-conditioned"
+    run_script(tmp_path, "--obs-type", "state", "--vector-env", "sync", "--total-timesteps", "2000", flag)
     checkpoint = load_checkpoint(os.path.join(only_run_dir(tmp_path), "last.ckpt"))
     latent_dim, stack = checkpoint["args"]["latent_dim"], checkpoint["args"]["latent_stack"]
-    # Adam's state is keyed by the parameter's position in agent.parameters() (the critic's view is a buffer, not
-    # saved, so the names in the checkpoint are the parameters').
+    # Adam's state is keyed by the parameter's position in agent.parameters() (the Agent has no buffers).
     position = {name: i for i, name in enumerate(checkpoint["agent"])}
-    for first_layer, reads in (("critic.0.weight", critic_reads), ("actor_mean.0.weight", actor_reads)):
+    for first_layer in ("critic.0.weight", "actor_mean.0.weight"):
         second_moment = checkpoint["optimizer"]["state"][position[first_layer]]["exp_avg_sq"]
         goal_columns, stack_columns = second_moment[:, stack * latent_dim :], second_moment[:, : stack * latent_dim]
         assert stack_columns.abs().sum() > 0
-        assert (goal_columns.abs().sum() > 0) == reads, first_layer
+        assert (goal_columns.abs().sum() > 0) == goal_conditioned, first_layer
 
 
 @pytest.mark.parametrize("end_on_reach", [False, True])
