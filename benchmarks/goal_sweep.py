@@ -1,4 +1,4 @@
-"""Does the goal steer the policy? A cartpole pixel run's policy, conditioned on each of its goals in turn.
+"""Does the goal steer the policy? A cartpole run's policy, conditioned on each of its goals in turn.
 
     python benchmarks/goal_sweep.py --checkpoint runs/<run>/final.ckpt [--episodes 3]
 
@@ -13,7 +13,8 @@ the other goals: a policy the goal steers spends more time in the goal it is giv
 It also sets the attempts that reach the goal given (the training's success test: the latent enters the goal's radius
 within `goal_horizon` decisions) beside the attempts that reach another goal: what the reach rate of a policy blind to
 its goal would be, by chance.
-About 2 minutes on 2 CPU cores for 16 goals x 3 episodes.
+Pixel runs (RGB, not `--edges`) and state or position runs: the run's own VAE encodes what its env gives, as training
+did. About 2 minutes on 2 CPU cores for 16 goals x 3 episodes from pixels, seconds from the state.
 """
 
 import argparse
@@ -28,8 +29,16 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import gsf_ppo_cartpole as gsf  # noqa: E402
-from benchmarks.velocity_probe import load_pixel_run, rebuild_policy  # noqa: E402
+from benchmarks.velocity_probe import rebuild_policy  # noqa: E402
+from common.checkpoint import load_checkpoint  # noqa: E402
 from common.envs import DMCEnv  # noqa: E402
+
+
+def load_run(path: str) -> dict:
+    checkpoint = load_checkpoint(path)
+    if checkpoint["args"]["obs_type"] == "pixels" and checkpoint["args"]["edges"]:
+        raise SystemExit(f"error: {path} is an --edges run; the sweep renders RGB frames only")
+    return checkpoint
 
 
 @torch.no_grad()
@@ -40,12 +49,20 @@ def sweep(checkpoint: dict, episodes: int, seed: int) -> list:
     stack_size, latent_dim = run_args["latent_stack"], run_args["latent_dim"]
     vae, agent, normalise = rebuild_policy(checkpoint)
 
+    obs_type = run_args["obs_type"]
+    if obs_type != "pixels":  # the script's vae_input: the state vector standardised by the run's running statistics
+        obs_rms = checkpoint["normalisers"]["obs"]
+        obs_mean = torch.as_tensor(obs_rms["mean"], dtype=torch.float32)
+        obs_std = torch.as_tensor(np.sqrt(obs_rms["var"] + 1e-8), dtype=torch.float32)
+
     def encode(obs):
-        return vae.encode(torch.as_tensor(obs[None], dtype=torch.float32) / 255.0)[0][0]
+        x = torch.as_tensor(obs[None], dtype=torch.float32)
+        x = x / 255.0 if obs_type == "pixels" else ((x - obs_mean) / obs_std).clamp(-10, 10)
+        return vae.encode(x)[0][0]
 
     centroids = torch.as_tensor(checkpoint["goal_space"]["centroids"], dtype=torch.float32)
     radius = torch.as_tensor(checkpoint["goal_space"]["radius"], dtype=torch.float32)
-    env = DMCEnv("cartpole", "swingup", obs_type="pixels", action_repeat=run_args["action_repeat"],
+    env = DMCEnv("cartpole", "swingup", obs_type=obs_type, action_repeat=run_args["action_repeat"],
                  render_quality=run_args["render_quality"])
     rows = []
     for condition in range(len(centroids) + 1):
@@ -93,7 +110,7 @@ def given_and_other(matrix: np.ndarray) -> tuple:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="a gsf_ppo_cartpole.py pixel run's checkpoint (its policy plays)")
+    parser.add_argument("--checkpoint", required=True, help="a gsf_ppo_cartpole.py run's checkpoint (its policy plays)")
     parser.add_argument("--episodes", type=int, default=3, help="episodes per goal, the same seeds for every goal")
     parser.add_argument("--seed", type=int, default=777, help="seed of the first episode (the next add 1, 2, ...)")
     args = parser.parse_args()
@@ -101,7 +118,7 @@ def main():
         raise SystemExit("error: --episodes must be >= 1")
     torch.set_num_threads(1)  # one frame at a time: more threads only add their overhead (and slow a run beside it)
     start = time.time()
-    checkpoint = load_pixel_run(args.checkpoint)
+    checkpoint = load_run(args.checkpoint)
     task_goal = int(checkpoint["goal_space"]["task_goal"])
     rows = sweep(checkpoint, args.episodes, args.seed)
     num_goals = len(rows) - 1

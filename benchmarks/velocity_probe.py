@@ -55,7 +55,10 @@ def rebuild_policy(checkpoint: dict):
     """The run's VAE, its actor-critic and its latent standardisation (the script's normalise_latent)."""
     run_args = checkpoint["args"]
     stack_size, latent_dim = run_args["latent_stack"], run_args["latent_dim"]
-    vae = gsf.PixelVAE(3, latent_dim)
+    if run_args["obs_type"] == "pixels":
+        vae = gsf.PixelVAE(3, latent_dim)
+    else:  # state or position: the MLP VAE, its input size that of the run's observation normaliser
+        vae = gsf.StateVAE(len(checkpoint["normalisers"]["obs"]["mean"]), latent_dim, run_args["state_decoder_std"])
     vae.load_state_dict(checkpoint["vae"])
     agent = gsf.Agent((stack_size + 1) * latent_dim, 1, run_args["hidden_size"])
     agent.load_state_dict(checkpoint["agent"])

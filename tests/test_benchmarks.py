@@ -198,16 +198,19 @@ def test_goal_sweep_feeds_each_goal_and_zeros(tmp_path):
     import gsf_ppo_cartpole as gsf
     from common.checkpoint import save_checkpoint
 
-    args = gsf.Args(hidden_size=64, num_goals=3)
-    stack_dim = args.latent_stack * args.latent_dim
-    torch.manual_seed(0)
-    vae = gsf.PixelVAE(3, args.latent_dim)
-    latent = {"mean": np.zeros(args.latent_dim), "var": np.ones(args.latent_dim), "count": 1.0}
-    goal_space = {"centroids": 3 * torch.randn(args.num_goals, args.latent_dim), "radius": torch.full((3,), 1e3),
-                  "task_goal": 1}
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONWARNINGS="ignore")
     outputs = {}
-    for name in ("blind", "steered"):
+    # a pixel run's policy blind to its goal and one driven by it; a state run's, driven by it (its own VAE and
+    # observation normaliser encode the state vector, as in training)
+    for obs_type, name in (("pixels", "blind"), ("pixels", "steered"), ("state", "steered")):
+        args = gsf.Args(hidden_size=64, num_goals=3, obs_type=obs_type)
+        stack_dim = args.latent_stack * args.latent_dim
+        torch.manual_seed(0)
+        vae = gsf.PixelVAE(3, args.latent_dim) if obs_type == "pixels" else gsf.StateVAE(5, args.latent_dim)
+        normalisers = {"latent": {"mean": np.zeros(args.latent_dim), "var": np.ones(args.latent_dim), "count": 1.0},
+                       "obs": {"mean": np.zeros(5), "var": np.ones(5), "count": 1.0}}
+        goal_space = {"centroids": 3 * torch.randn(args.num_goals, args.latent_dim), "radius": torch.full((3,), 1e3),
+                      "task_goal": 1}
         agent = gsf.Agent(stack_dim + args.latent_dim, 1, 64)
         with torch.no_grad():
             first, last = agent.actor_mean[0], agent.actor_mean[-1]
@@ -216,9 +219,9 @@ def test_goal_sweep_feeds_each_goal_and_zeros(tmp_path):
             else:  # an actor driven by the goal slot alone, its actions inside the bounds (-1, 1)
                 first.weight[:, :stack_dim] = 0
                 last.weight.mul_(50)
-        path = tmp_path / f"{name}.ckpt"
+        path = tmp_path / f"{obs_type}_{name}.ckpt"
         save_checkpoint({"args": dataclasses.asdict(args), "global_step": 99, "vae": vae.state_dict(),
-                         "agent": agent.state_dict(), "normalisers": {"latent": latent}, "goal_space": goal_space},
+                         "agent": agent.state_dict(), "normalisers": normalisers, "goal_space": goal_space},
                         str(path))
         result = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "goal_sweep.py"), "--checkpoint",
                                  str(path), "--episodes", "1"], capture_output=True, text=True, env=env, cwd=ROOT,
@@ -232,14 +235,15 @@ def test_goal_sweep_feeds_each_goal_and_zeros(tmp_path):
         assert lines[5].startswith("summary | time in a goal's radius when given it 100.0%, when given another goal "
                                    "100.0% | return over goals "), lines[5]
         assert f"attempts ({args.goal_horizon} decisions) reaching the goal given 100.0%, another goal 100.0%" in lines[5]
-        outputs[name] = [float(re.search(r"return +(\S+)", line).group(1)) for line in lines[1:5]]
-    assert len(set(outputs["blind"])) == 1, outputs  # the goal slot is all that differs between rows
-    assert len(set(outputs["steered"][:3])) == 3, outputs  # and it is fed: each goal plays a different episode
-    state = tmp_path / "state.ckpt"
-    save_checkpoint({"args": dataclasses.asdict(gsf.Args(obs_type="state")), "global_step": 1}, str(state))
+        outputs[obs_type, name] = [float(re.search(r"return +(\S+)", line).group(1)) for line in lines[1:5]]
+    assert len(set(outputs["pixels", "blind"])) == 1, outputs  # the goal slot is all that differs between rows
+    for obs_type in ("pixels", "state"):  # and it is fed: each goal plays a different episode
+        assert len(set(outputs[obs_type, "steered"][:3])) == 3, outputs
+    edges = tmp_path / "edges.ckpt"
+    save_checkpoint({"args": dataclasses.asdict(gsf.Args(edges=True)), "global_step": 1}, str(edges))
     refused = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "goal_sweep.py"), "--checkpoint",
-                              str(state)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
-    assert refused.returncode != 0 and "not an RGB pixel run" in refused.stderr
+                              str(edges)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert refused.returncode != 0 and "an --edges run" in refused.stderr
 
 
 def test_goal_sweep_attempts_are_windows_of_the_horizon_within_each_episode():
