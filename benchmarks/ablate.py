@@ -11,7 +11,9 @@ variant and seed already recorded under the same flags and the same script defau
 (a row recorded before the script's defaults changed is run afresh).
 
 Score of a run: its mean eval return over the last third of the eval points (as in regress.py);
-the table shows it per seed, the mean and std across seeds, and the final eval return.
+the table shows it per seed, the mean and std across seeds (population std), the difference from the
+full method paired over the seeds both rows hold (mean ± its standard error, over n seeds), and the
+final eval return.
 """
 
 from __future__ import annotations
@@ -74,11 +76,27 @@ def script_defaults(script: str) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(module.Args())))  # as the record stores them
 
 
+def paired_difference(seeds: dict, full_seeds: dict) -> str:
+    """Score minus the full method's on each seed both hold: the mean ± its standard error, and n.
+
+    Paired because part of a seed's luck is shared by every variant (the same seed gives them the same
+    starting states), and pairing takes that part out of the difference's spread."""
+    shared = sorted(set(seeds) & set(full_seeds), key=int)
+    if not shared:
+        return "no shared seed"
+    diffs = [seed_score(seeds[s]["evals"]) - seed_score(full_seeds[s]["evals"]) for s in shared]
+    if len(diffs) == 1:
+        return f"{diffs[0]:+.1f} (1)"
+    return f"{np.mean(diffs):+.1f} ± {np.std(diffs, ddof=1) / np.sqrt(len(diffs)):.1f} ({len(diffs)})"
+
+
 def table(record: dict) -> str:
     budgets = sorted({" ".join(e["flags"][:4]) for e in record["variants"].values() if e["seeds"]})
     lines = [f"runs: {', '.join(budgets)} (flags beyond the variant's below; score: mean eval return, last third)", "",
-             "| variant | flags | score per seed | mean ± std | final eval return per seed |",
-             "|---|---|---|---|---|"]
+             "| variant | flags | score per seed | mean ± std | against full, paired (n seeds) | "
+             "final eval return per seed |",
+             "|---|---|---|---|---|---|"]
+    full = record["variants"].get("full", {}).get("seeds", {})
     for name in VARIANTS:
         entry = record["variants"].get(name)
         if not entry or not entry["seeds"]:
@@ -89,6 +107,7 @@ def table(record: dict) -> str:
         seeds = ", ".join(f"s{s}: {v:.1f}" for s, v in zip(sorted(entry["seeds"], key=int), scores))
         spread = f"{np.mean(scores):.1f} ± {np.std(scores):.1f}" if len(scores) > 1 else f"{scores[0]:.1f}"
         lines.append(f"| {name} | `{' '.join(VARIANTS[name][0]) or '(defaults)'}` | {seeds} | {spread} | "
+                     f"{paired_difference(entry['seeds'], full) if name != 'full' else '–'} | "
                      f"{', '.join(f'{v:.1f}' for v in finals)} |")
     return "\n".join(lines)
 

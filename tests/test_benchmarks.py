@@ -81,6 +81,29 @@ def test_ablate_records_each_run_and_skips_what_is_recorded(tmp_path):
     assert "plain-ppo-on-latents seed 1: already recorded, skipped" in third.stdout
 
 
+def test_ablation_table_pairs_each_row_with_the_full_method_on_shared_seeds():
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import ablate
+
+    def run(*last_third):  # nine evals: the score is the mean of the last three
+        return {"evals": [{"episodic_return": r} for r in (0.0,) * 6 + last_third]}
+
+    record = {"variants": {
+        "full": {"flags": [], "seeds": {"1": run(100, 100, 100), "2": run(200, 200, 200), "3": run(300, 300, 300)}},
+        # seeds 1 and 2 are shared: differences -10 and -30, mean -20, standard error 20 / sqrt(2) / sqrt(2) = 10
+        "no-novelty": {"flags": [], "seeds": {"1": run(90, 90, 90), "2": run(170, 170, 170), "4": run(0, 0, 0)}},
+        "no-lp": {"flags": [], "seeds": {"5": run(50, 50, 50)}},
+        "pure-intrinsic": {"flags": [], "seeds": {"3": run(320, 300, 310)}},
+    }}
+    rows = {line.split(" | ")[0][2:]: line.split(" | ") for line in ablate.table(record).splitlines()
+            if line.startswith("| ") and not line.startswith("| variant")}
+    assert rows["full"][4] == "–"
+    assert rows["no-novelty"][4] == "-20.0 ± 10.0 (2)"
+    assert rows["no-novelty"][3] == f"{np.mean([90, 170, 0]):.1f} ± {np.std([90, 170, 0]):.1f}"
+    assert rows["no-lp"][4] == "no shared seed"
+    assert rows["pure-intrinsic"][4] == "+10.0 (1)"
+
+
 def test_vae_probe_prints_kl_and_both_probes():
     cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "vae_probe.py"), "--num-frames", "600", "--updates", "5",
            "--foreground-weight", "15"]
