@@ -90,7 +90,7 @@ def test_ablation_table_pairs_each_row_with_the_full_method_on_shared_seeds():
 
     record = {"variants": {
         "full": {"flags": [], "seeds": {"1": run(100, 100, 100), "2": run(200, 200, 200), "3": run(300, 300, 300)}},
-        # seeds 1 and 2 are shared: differences -10 and -30, mean -20, standard error 20 / sqrt(2) / sqrt(2) = 10
+        # seeds 1 and 2 are shared: differences -10 and -30, mean -20, sample std 20 / sqrt(2), its error / sqrt(2) = 10
         "no-novelty": {"flags": [], "seeds": {"1": run(90, 90, 90), "2": run(170, 170, 170), "4": run(0, 0, 0)}},
         "no-lp": {"flags": [], "seeds": {"5": run(50, 50, 50)}},
         "pure-intrinsic": {"flags": [], "seeds": {"3": run(320, 300, 310)}},

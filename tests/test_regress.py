@@ -44,20 +44,31 @@ def copy_with(tmp_path, original: str, replacement: str):
     return str(path)
 
 
+@pytest.fixture(scope="module")
+def this_machines_record(tmp_path_factory):
+    """Seed 1 of the smoke tier recorded here, from the untouched script: the committed record was made on
+    one CPU model, and on any other the rule is the seed-spread tolerance, which a 6k-step run cannot be
+    expected to fail on these bugs; against a record of this machine the exact rule applies everywhere."""
+    record = str(tmp_path_factory.mktemp("record") / "gsf_ppo_cartpole.smoke.json")
+    result = run_regress(os.path.join(ROOT, "gsf_ppo_cartpole.py"), "--write", "--seeds", "1", "--record", record)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
+    return record
+
+
 @pytest.mark.parametrize("bug", list(PLANTED_BUGS))
-def test_a_planted_bug_fails_the_check(tmp_path, bug):
+def test_a_planted_bug_fails_the_check(tmp_path, bug, this_machines_record):
     script = copy_with(tmp_path, *PLANTED_BUGS[bug])
-    record = os.path.join(ROOT, "benchmarks", "recorded", "gsf_ppo_cartpole.smoke.json")
-    result = run_regress(script, "--record", record, "--seeds", "1")
+    result = run_regress(script, "--record", this_machines_record, "--seeds", "1")
+    assert "rule: exact equality" in result.stdout, result.stdout[-3000:]
     assert result.returncode == 1, f"{bug} was not caught:\n{result.stdout[-3000:]}\n{result.stderr[-2000:]}"
     assert "REGRESSION" in result.stdout and "DIFFERS" in result.stdout
 
 
-def test_an_untouched_copy_passes(tmp_path):
+def test_an_untouched_copy_passes(tmp_path, this_machines_record):
     script = tmp_path / "gsf_ppo_cartpole.py"
     shutil.copy(os.path.join(ROOT, "gsf_ppo_cartpole.py"), script)
-    record = os.path.join(ROOT, "benchmarks", "recorded", "gsf_ppo_cartpole.smoke.json")
-    result = run_regress(str(script), "--record", record, "--seeds", "1")
+    result = run_regress(str(script), "--record", this_machines_record, "--seeds", "1")
+    assert "rule: exact equality" in result.stdout, result.stdout[-3000:]
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
 
 
