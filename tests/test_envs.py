@@ -30,6 +30,18 @@ def test_position_is_the_state_without_its_velocities(domain, task):
     assert len(obs_state) == len(obs_position) + raw["velocity"].size
 
 
+@pytest.mark.parametrize("domain,task", [("cartpole", "swingup"), ("cheetah", "run"), ("hopper", "hop")])
+def test_each_domain_renders_a_frame_that_moves(domain, task):
+    """The pixel path is run end to end on cartpole alone (tests/test_smoke.py); each domain's own camera here."""
+    env = DMCEnv(domain, task, obs_type="pixels")
+    first, _ = env.reset(seed=0)
+    for _ in range(20):
+        later, *_ = env.step(np.full(env.action_space.shape, 0.5, dtype=np.float32))
+    assert first.shape == later.shape == (3, 64, 64) and first.dtype == np.uint8
+    assert first.std() > 10, f"{domain}'s frame looks blank (pixel std {first.std():.1f})"
+    assert np.abs(first.astype(float) - later).mean() > 1, f"{domain} did not move in 20 decisions"
+
+
 def test_edges_channel():
     env = DMCEnv("cartpole", "swingup", obs_type="pixels", edges=True)
     obs, _ = env.reset(seed=0)

@@ -31,7 +31,9 @@ def run_regress(script, *flags):
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_smoke_tier_reproduces_the_recorded_returns(script):
-    result = run_regress(script)
+    # seed 1 of the three recorded: on the recorded platform it must match to the last bit, as each seed must;
+    # `python benchmarks/regress.py SCRIPT --tier smoke` reruns all three
+    result = run_regress(script, "--seeds", "1")
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
     assert "PASS" in result.stdout
 

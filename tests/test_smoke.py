@@ -53,12 +53,12 @@ def scalars(run_dir):
     return acc
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
-@pytest.mark.parametrize("obs_type", ["state", "pixels"])
-def test_smoke_run_writes_the_logging_keys(tmp_path, script, obs_type):
-    result = run_script(tmp_path, "--obs-type", obs_type, "--vector-env", "async" if obs_type == "state" else "sync",
-                        script=script)
-    run_dir = only_run_dir(tmp_path)
+def eval_returns(run_dir):
+    return [e["returns"] for e in json.load(open(os.path.join(run_dir, "eval_history.json")))["evals"]]
+
+
+def check_smoke_run(run_dir, result, obs_type):
+    """The logging keys, the pictures of every goal refresh, the two evals, the checkpoint, the progress line."""
     acc = scalars(run_dir)
     tags = set(acc.Tags()["scalars"])
     missing = [k for k in CLEANRL_KEYS + OUR_KEYS if k not in tags]
@@ -75,6 +75,48 @@ def test_smoke_run_writes_the_logging_keys(tmp_path, script, obs_type):
         assert 0 <= e["episodic_return"] <= 1000 and 0 <= e["success_rate"] <= 1
     assert os.path.isfile(os.path.join(run_dir, "last.ckpt"))
     assert "steps/s" in result.stdout and "ETA" in result.stdout
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_state_smoke_run_writes_the_logging_keys_and_repeats_under_its_seed(tmp_path, script):
+    """Each script end to end from its state; a second run of the same seed (async env workers and all)
+    gives identical eval returns."""
+    flags = ["--obs-type", "state", "--vector-env", "async", "--seed", "3"]
+    result = run_script(tmp_path / "a", *flags, script=script)
+    first = only_run_dir(tmp_path / "a")
+    check_smoke_run(first, result, "state")
+    run_script(tmp_path / "b", *flags, script=script)
+    assert eval_returns(first) == eval_returns(only_run_dir(tmp_path / "b"))
+
+
+def test_pixel_smoke_run_writes_the_logging_keys_pictures_and_an_eval_video(tmp_path):
+    """Cartpole end to end from pixels, then --eval-only on its checkpoint writes the video. One script
+    stands for the three: the pixel path (VAE, pictures, video) is in the shared sections, which
+    tests/test_shared_sections.py holds identical, and each domain's camera is rendered in tests/test_envs.py."""
+    import cv2
+
+    # --vae-lr 1e-3: the few updates of this budget at cartpole's default 1e-4 leave the decoder's output flat
+    result = run_script(tmp_path, "--obs-type", "pixels", "--vector-env", "sync", "--vae-lr", "1e-3")
+    run_dir = only_run_dir(tmp_path)
+    check_smoke_run(run_dir, result, "pixels")
+
+    run_script(tmp_path, "--obs-type", "pixels", "--vector-env", "sync", "--eval-only",
+               "--eval-episodes", "1", "--capture-video", "--resume", os.path.join(run_dir, "last.ckpt"))
+    (video,) = glob.glob(os.path.join(run_dir, "videos", "*.mp4"))
+    capture = cv2.VideoCapture(video)
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame)
+    assert len(frames) == 500, "one eval episode: 1000 control steps at action repeat 2"
+    # A title strip over three 256x256 panels: frame | reconstruction | decoded goal.
+    assert frames[0].shape[1] == 3 * 256 and frames[0].shape[0] >= 256
+    panels = frames[len(frames) // 2][-256:].reshape(256, 3, 256, 3).transpose(1, 0, 2, 3)
+    assert all(panel.std() > 5 for panel in panels), [float(panel.std()) for panel in panels]
+    check_pictures(os.path.join(run_dir, "eval_only", "images"), ["reconstructions", "decoded_centroids", "latent_map"],
+                   refreshes=1)
 
 
 # Smallest size of each picture (height, width) with SMALL's 8 goals and 8 reconstructed frames.
@@ -121,43 +163,6 @@ def test_checkpoint_loads_and_resumes(tmp_path):
     assert os.path.getmtime(ckpt) == before, "eval-only must not touch the checkpoint"
 
 
-def test_pixel_eval_only_writes_a_video_of_frame_reconstruction_and_goal(tmp_path):
-    import cv2
-
-    # --vae-lr 1e-3: the 10 warm-up updates of this budget at cartpole's default 1e-4 leave the decoder's output flat
-    run_script(tmp_path, "--obs-type", "pixels", "--vector-env", "sync", "--total-timesteps", "2000",
-               "--eval-every", "0", "--vae-lr", "1e-3")
-    run_dir = only_run_dir(tmp_path)
-    run_script(tmp_path, "--obs-type", "pixels", "--vector-env", "sync", "--eval-only", "--capture-video",
-               "--resume", os.path.join(run_dir, "last.ckpt"))
-    (video,) = glob.glob(os.path.join(run_dir, "videos", "*.mp4"))
-    capture = cv2.VideoCapture(video)
-    frames = []
-    while True:
-        ok, frame = capture.read()
-        if not ok:
-            break
-        frames.append(frame)
-    assert len(frames) == 500, "one eval episode: 1000 control steps at action repeat 2"
-    # A title strip over three 256x256 panels: frame | reconstruction | decoded goal.
-    assert frames[0].shape[1] == 3 * 256 and frames[0].shape[0] >= 256
-    panels = frames[len(frames) // 2][-256:].reshape(256, 3, 256, 3).transpose(1, 0, 2, 3)
-    assert all(panel.std() > 5 for panel in panels), [float(panel.std()) for panel in panels]
-    check_pictures(os.path.join(run_dir, "eval_only", "images"), ["reconstructions", "decoded_centroids", "latent_map"],
-                   refreshes=1)
-
-
-@pytest.mark.parametrize("script", SCRIPTS)
-def test_same_seed_gives_identical_eval_returns(tmp_path, script):
-    returns = []
-    for name in ("a", "b"):
-        run_script(tmp_path / name, "--obs-type", "state", "--vector-env", "async", "--seed", "3", script=script)
-        evals = json.load(open(os.path.join(only_run_dir(tmp_path / name), "eval_history.json")))["evals"]
-        returns.append([e["returns"] for e in evals])
-    assert returns[0] == returns[1]
-    assert len(returns[0]) >= 2
-
-
 BAD_INPUT = [
     (["--obs-type", "rgb"], "--obs-type must be 'pixels', 'state' or 'position'"),
     (["--num-envs", "0"], "--num-envs must be > 0"),
@@ -172,12 +177,27 @@ BAD_INPUT = [
 
 
 @pytest.mark.parametrize("flags,message", BAD_INPUT)
-def test_bad_input_fails_at_start_with_one_line(tmp_path, flags, message):
-    result = run_script(tmp_path, "--obs-type", "state", *flags, check=False)
+def test_bad_input_fails_at_start_with_one_line(tmp_path, capsys, flags, message):
+    """Through the script's main() in this process (a process per case would pay torch's import each time;
+    the command line's own path is the next test)."""
+    import tyro
+
+    import gsf_ppo_cartpole
+
+    args = tyro.cli(gsf_ppo_cartpole.Args, args=["--run-dir", str(tmp_path), *SMALL, "--obs-type", "state", *flags])
+    with pytest.raises(SystemExit) as exited:
+        gsf_ppo_cartpole.main(args)
+    assert exited.value.code == 2
+    lines = [line for line in capsys.readouterr().err.strip().splitlines() if line]
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], lines
+    assert not glob.glob(os.path.join(str(tmp_path), "*")), "nothing is written on bad input"
+
+
+def test_bad_input_on_the_command_line_exits_2_with_one_line_and_no_traceback(tmp_path):
+    result = run_script(tmp_path, "--obs-type", "state", "--num-envs", "0", check=False)
     assert result.returncode == 2
     lines = [line for line in result.stderr.strip().splitlines() if line]
-    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], result.stderr
-    assert "Traceback" not in result.stderr
+    assert len(lines) == 1 and lines[0] == "error: --num-envs must be > 0, got 0", result.stderr
     assert not glob.glob(os.path.join(str(tmp_path), "*")), "nothing is written on bad input"
 
 
@@ -238,37 +258,30 @@ def test_a_goal_is_kept_to_the_horizon_unless_end_attempt_on_reach(tmp_path, end
         assert attempts == episodes
 
 
-@pytest.mark.parametrize("updates", [0, 2])
-def test_vae_updates_per_rollout_zero_freezes_the_vae_after_its_warm_up(tmp_path, updates):
-    """Two runs of one seed, 3000 and 4000 env steps: with 0 updates per rollout their final VAEs are
-    the warm-up's, so identical; with 2 the longer run has trained further. The logged KL stays a
-    measurement (> 0), not the 0 of an empty loop."""
-    from common.checkpoint import load_checkpoint
-
-    vaes = []
-    for steps in ("3000", "4000"):
-        run_script(tmp_path / steps, "--obs-type", "state", "--vector-env", "sync", "--total-timesteps", steps,
-                   "--vae-updates-per-rollout", str(updates))
-        run_dir = only_run_dir(tmp_path / steps)
-        vaes.append(load_checkpoint(os.path.join(run_dir, "last.ckpt"))["vae"])
-        assert all(e.value > 0 for e in scalars(run_dir).Scalars("vae/kl"))
-    same = all(torch.equal(vaes[0][k], vaes[1][k]) for k in vaes[0])
-    assert same == (updates == 0)
-
-
-def test_vae_freeze_step_stops_the_vae_after_it_has_trained_online(tmp_path):
-    """--vae-freeze-step 2500: runs of 3000 and 4000 env steps end with the same VAE (nothing learned
-    after step 2500), and it is not the warm-up's (it learned online until then). --no-anneal-lr: the
-    annealed learning rate depends on the run's length, so the two runs would part before step 2500."""
+def test_vae_updates_per_rollout_zero_and_vae_freeze_step_stop_the_vae(tmp_path):
+    """Runs of one seed ending at 3000 and 4000 env steps. With 0 VAE updates per rollout both end with the
+    warm-up's VAE; with --vae-freeze-step 2500 both end with one VAE that is not the warm-up's (it learned
+    online until step 2500); without a freeze the 4000-step run's VAE has trained past it. The logged KL
+    stays a measurement (> 0), not the 0 of an empty loop. --no-anneal-lr: the annealed learning rate
+    depends on the run's length, so runs of different lengths would part before step 2500."""
     from common.checkpoint import load_checkpoint
 
     def final_vae(name, steps, *flags):
         run_script(tmp_path / name, "--obs-type", "state", "--vector-env", "sync", "--total-timesteps", steps,
                    "--no-anneal-lr", *flags)
-        return load_checkpoint(os.path.join(only_run_dir(tmp_path / name), "last.ckpt"))["vae"]
+        run_dir = only_run_dir(tmp_path / name)
+        assert all(e.value > 0 for e in scalars(run_dir).Scalars("vae/kl")), name
+        return load_checkpoint(os.path.join(run_dir, "last.ckpt"))["vae"]
 
-    frozen_at_2500 = final_vae("a", "3000", "--vae-freeze-step", "2500")
-    frozen_at_2500_longer = final_vae("b", "4000", "--vae-freeze-step", "2500")
-    warm_up_only = final_vae("c", "3000", "--vae-updates-per-rollout", "0")
-    assert all(torch.equal(frozen_at_2500[k], frozen_at_2500_longer[k]) for k in frozen_at_2500)
-    assert not all(torch.equal(frozen_at_2500[k], warm_up_only[k]) for k in frozen_at_2500)
+    def same(a, b):
+        return all(torch.equal(a[k], b[k]) for k in a)
+
+    warm_up_only = final_vae("warm3000", "3000", "--vae-updates-per-rollout", "0")
+    warm_up_only_longer = final_vae("warm4000", "4000", "--vae-updates-per-rollout", "0")
+    frozen_at_2500 = final_vae("frozen3000", "3000", "--vae-freeze-step", "2500")
+    frozen_at_2500_longer = final_vae("frozen4000", "4000", "--vae-freeze-step", "2500")
+    never_frozen = final_vae("online4000", "4000")
+    assert same(warm_up_only, warm_up_only_longer)
+    assert same(frozen_at_2500, frozen_at_2500_longer)
+    assert not same(frozen_at_2500, warm_up_only)
+    assert not same(never_frozen, frozen_at_2500_longer)
