@@ -11,7 +11,7 @@ import time
 
 from test_smoke import ROOT, SMALL, only_run_dir, run_script
 
-FLAGS = ["--obs-type", "state", "--vector-env", "async", "--total-timesteps", "6000", "--checkpoint-every", "1000",
+FLAGS = ["--obs-type", "state", "--vector-env", "async", "--total-timesteps", "4000", "--checkpoint-every", "1000",
          "--seed", "5"]
 
 

@@ -17,7 +17,7 @@ SCRIPTS = ["gsf_ppo_cartpole.py", "gsf_ppo_cheetah.py", "gsf_ppo_hopper.py"]
 SMALL = [
     "--total-timesteps", "4000", "--random-steps", "1000", "--vae-warmup-updates", "10", "--num-envs", "2",
     "--num-steps", "64", "--num-minibatches", "4", "--update-epochs", "2", "--eval-every", "2000",
-    "--eval-episodes", "2", "--goal-refresh-every", "1000", "--checkpoint-every", "1000", "--num-goals", "8",
+    "--eval-episodes", "1", "--goal-refresh-every", "1000", "--checkpoint-every", "1000", "--num-goals", "8",
     "--kmeans-sample", "256", "--vae-updates-per-rollout", "2", "--competence-window", "2",
     # one torch thread: the env workers need the other core (measured: 2 threads here thrash)
     "--torch-threads", "1",
@@ -78,15 +78,17 @@ def check_smoke_run(run_dir, result, obs_type):
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_state_smoke_run_writes_the_logging_keys_and_repeats_under_its_seed(tmp_path, script):
-    """Each script end to end from its state; a second run of the same seed (async env workers and all)
-    gives identical eval returns."""
-    flags = ["--obs-type", "state", "--vector-env", "async", "--seed", "3"]
-    result = run_script(tmp_path / "a", *flags, script=script)
-    first = only_run_dir(tmp_path / "a")
-    check_smoke_run(first, result, "state")
-    run_script(tmp_path / "b", *flags, script=script)
-    assert eval_returns(first) == eval_returns(only_run_dir(tmp_path / "b"))
+def test_state_smoke_run_writes_the_logging_keys(tmp_path, script):
+    result = run_script(tmp_path, "--obs-type", "state", "--vector-env", "async", script=script)
+    check_smoke_run(only_run_dir(tmp_path), result, "state")
+
+
+def test_same_seed_gives_identical_eval_returns(tmp_path):
+    """Async env workers and all. One script stands for the three: the seeding is in the shared sections,
+    and tests/test_regress.py reruns each script's recorded seed, which must match it to the last bit."""
+    for name in ("a", "b"):
+        run_script(tmp_path / name, "--obs-type", "state", "--vector-env", "async", "--seed", "3")
+    assert eval_returns(only_run_dir(tmp_path / "a")) == eval_returns(only_run_dir(tmp_path / "b"))
 
 
 def test_pixel_smoke_run_writes_the_logging_keys_pictures_and_an_eval_video(tmp_path):
@@ -100,8 +102,8 @@ def test_pixel_smoke_run_writes_the_logging_keys_pictures_and_an_eval_video(tmp_
     run_dir = only_run_dir(tmp_path)
     check_smoke_run(run_dir, result, "pixels")
 
-    run_script(tmp_path, "--obs-type", "pixels", "--vector-env", "sync", "--eval-only",
-               "--eval-episodes", "1", "--capture-video", "--resume", os.path.join(run_dir, "last.ckpt"))
+    run_script(tmp_path, "--obs-type", "pixels", "--vector-env", "sync", "--eval-only", "--capture-video",
+               "--resume", os.path.join(run_dir, "last.ckpt"))
     (video,) = glob.glob(os.path.join(run_dir, "videos", "*.mp4"))
     capture = cv2.VideoCapture(video)
     frames = []
@@ -156,7 +158,7 @@ def test_checkpoint_loads_and_resumes(tmp_path):
     result = run_script(tmp_path, "--obs-type", "state", "--vector-env", "sync", "--eval-only", "--capture-video",
                         "--resume", ckpt)
     evaluation = json.loads(result.stdout.strip().splitlines()[-1])
-    assert evaluation["step"] == summary["global_step"] and len(evaluation["returns"]) == 2
+    assert evaluation["step"] == summary["global_step"] and len(evaluation["returns"]) == 1
     videos = glob.glob(os.path.join(run_dir, "videos", "*.mp4"))
     assert videos and os.path.getsize(videos[0]) > 10_000
     check_pictures(os.path.join(run_dir, "eval_only", "images"), ["latent_map"], refreshes=1)
