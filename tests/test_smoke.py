@@ -85,10 +85,12 @@ def test_state_smoke_run_writes_the_logging_keys(tmp_path, script):
 
 def test_same_seed_gives_identical_eval_returns(tmp_path):
     """Async env workers and all. One script stands for the three: the seeding is in the shared sections,
-    and tests/test_regress.py reruns each script's recorded seed, which must match it to the last bit."""
+    and tests/test_regress.py reruns each script's recorded seed (to the last bit on the recorded platform)."""
     for name in ("a", "b"):
         run_script(tmp_path / name, "--obs-type", "state", "--vector-env", "async", "--seed", "3")
-    assert eval_returns(only_run_dir(tmp_path / "a")) == eval_returns(only_run_dir(tmp_path / "b"))
+    first, second = eval_returns(only_run_dir(tmp_path / "a")), eval_returns(only_run_dir(tmp_path / "b"))
+    assert first == second
+    assert len(first) == 2
 
 
 def test_pixel_smoke_run_writes_the_logging_keys_pictures_and_an_eval_video(tmp_path):
