@@ -8,7 +8,7 @@ Records live in benchmarks/recorded/<script>.<tier>.json: the flags, seeds, comm
 versions, machine, and the eval return and success rate at every eval point of every seed.
 
 The rule, and why:
-  * Same platform (same CPU model, Python, torch, NumPy, MuJoCo, dm_control, gymnasium) and a
+  * Same platform (same CPU model and SIMD path, Python, torch, NumPy, MuJoCo, dm_control, gymnasium) and a
     bit-reproducible configuration (one torch thread, deterministic torch): a run is a
     pure function of its seed, so every eval return must be equal to the recorded one, to the
     last bit. Anything else is a behaviour change, and a smoke run is too short for a tolerance
@@ -54,6 +54,9 @@ TIER_FLAGS = {
 TIER_SEEDS = {"smoke": [1, 2, 3], "full": [1]}
 # Training curves at the last iteration, compared under the exact rule too: a short hopper run
 # scores 0 at every eval, so its returns alone would not notice a broken update.
+# What makes torch, MKL and oneDNN take a narrower SIMD path than the CPU offers: set all three to AVX2 on an
+# AVX-512 machine to rerun a record made on an AVX2 one.
+SIMD_OVERRIDES = ("ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS", "ONEDNN_MAX_CPU_ISA")
 FINAL_SCALARS = ["losses/value_loss", "losses/policy_loss", "losses/entropy", "vae/recon_loss", "vae/kl",
                  "reward/total", "goals/task_goal"]
 
@@ -82,7 +85,16 @@ def platform_fingerprint() -> dict:
         with open("/proc/cpuinfo") as f:
             cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
     versions = {name: metadata.version(name) for name in ("torch", "numpy", "mujoco", "dm_control", "gymnasium")}
-    return {"cpu": cpu, "cpu_count": os.cpu_count(), "python": platform.python_version(), **versions}
+    import torch
+
+    # One CPU model name can cover machines with and without AVX-512 ("AMD EPYC" does), and torch, MKL and
+    # oneDNN pick their kernels by what the CPU has, so the float path, and a run, differs between them
+    # (README, "Why a record does not reproduce"). The variables that force a narrower path are part of it too.
+    simd = {"simd": torch.backends.cpu.get_cpu_capability()}
+    forced = {name: os.environ[name] for name in SIMD_OVERRIDES if os.environ.get(name)}
+    if forced:
+        simd["simd_overrides"] = forced
+    return {"cpu": cpu, "cpu_count": os.cpu_count(), **simd, "python": platform.python_version(), **versions}
 
 
 def git_commit(root: str = ROOT) -> str:

@@ -1,6 +1,7 @@
 """The recorded smoke tier: every script still reproduces its recorded returns, and the check
 bites: a copy of a script with a planted bug fails it, an untouched copy passes."""
 
+import json
 import os
 import shutil
 import subprocess
@@ -95,6 +96,23 @@ def test_exact_rule_fails_on_any_difference():
     assert not regress.compare(record, {1: evals(100, 300, 310.0000001)}, exact=True)
     # equal returns (a hopper that never hops) but a different training curve
     assert not regress.compare(record, {1: evals(100, 300, 310, value_loss=1.0001)}, exact=True)
+
+
+def test_the_fingerprint_tells_simd_paths_apart():
+    """One CPU model name can cover machines with and without AVX-512, whose runs differ: the fingerprint
+    carries the SIMD path torch takes and any variable that narrows it, so such records never meet the exact rule."""
+    code = "import json, sys; sys.path.insert(0, 'benchmarks'); import regress; print(json.dumps(regress.platform_fingerprint()))"
+
+    def fingerprint(**forced):
+        env = {k: v for k, v in os.environ.items() if k not in regress.SIMD_OVERRIDES}
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                             env={**env, **forced}, check=True).stdout
+        return json.loads(out)
+
+    plain, narrowed = fingerprint(), fingerprint(ATEN_CPU_CAPABILITY="default")
+    assert "simd_overrides" not in plain and plain["simd"] in ("AVX512", "AVX2", "DEFAULT", "ZVECTOR", "SVE256")
+    assert narrowed["simd"] == "DEFAULT" and narrowed["simd_overrides"] == {"ATEN_CPU_CAPABILITY": "default"}
+    assert plain != narrowed
 
 
 def test_commit_is_dirty_for_a_changed_script_not_for_a_written_record(tmp_path):
