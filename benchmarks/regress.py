@@ -54,11 +54,11 @@ TIER_FLAGS = {
 TIER_SEEDS = {"smoke": [1, 2, 3], "full": [1]}
 # Training curves at the last iteration, compared under the exact rule too: a short hopper run
 # scores 0 at every eval, so its returns alone would not notice a broken update.
+FINAL_SCALARS = ["losses/value_loss", "losses/policy_loss", "losses/entropy", "vae/recon_loss", "vae/kl",
+                 "reward/total", "goals/task_goal"]
 # What makes torch, MKL and oneDNN take a narrower SIMD path than the CPU offers: set all three to AVX2 on an
 # AVX-512 machine to rerun a record made on an AVX2 one.
 SIMD_OVERRIDES = ("ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS", "ONEDNN_MAX_CPU_ISA")
-FINAL_SCALARS = ["losses/value_loss", "losses/policy_loss", "losses/entropy", "vae/recon_loss", "vae/kl",
-                 "reward/total", "goals/task_goal"]
 
 
 @dataclass
