@@ -56,9 +56,11 @@ TIER_SEEDS = {"smoke": [1, 2, 3], "full": [1]}
 # scores 0 at every eval, so its returns alone would not notice a broken update.
 FINAL_SCALARS = ["losses/value_loss", "losses/policy_loss", "losses/entropy", "vae/recon_loss", "vae/kl",
                  "reward/total", "goals/task_goal"]
-# What makes torch, MKL and oneDNN take a narrower SIMD path than the CPU offers: set all three to AVX2 on an
-# AVX-512 machine to rerun a record made on an AVX2 one.
-SIMD_OVERRIDES = ("ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS", "ONEDNN_MAX_CPU_ISA")
+# What makes torch, MKL, oneDNN and NumPy take a narrower SIMD path than the CPU offers. On an AVX-512 machine,
+# ONEDNN_MAX_CPU_ISA=AVX2 (the convolutions) and NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR" (the
+# reward's exp) rerun a record made on an AVX2 one to the last bit; torch's and MKL's changed nothing measured
+# (README, "Why a record does not reproduce").
+SIMD_OVERRIDES = ("ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS", "ONEDNN_MAX_CPU_ISA", "NPY_DISABLE_CPU_FEATURES")
 
 
 @dataclass

@@ -113,6 +113,10 @@ def test_the_fingerprint_tells_simd_paths_apart():
     assert "simd_overrides" not in plain and plain["simd"] in ("AVX512", "AVX2", "DEFAULT", "ZVECTOR", "SVE256")
     assert narrowed["simd"] == "DEFAULT" and narrowed["simd_overrides"] == {"ATEN_CPU_CAPABILITY": "default"}
     assert plain != narrowed
+    # NumPy's own dispatch, which torch's capability does not show (AVX512_SPR: a target few CPUs have, so nothing moves)
+    numpy_narrowed = fingerprint(NPY_DISABLE_CPU_FEATURES="AVX512_SPR")
+    assert numpy_narrowed["simd"] == plain["simd"]
+    assert numpy_narrowed["simd_overrides"] == {"NPY_DISABLE_CPU_FEATURES": "AVX512_SPR"}
 
 
 def test_commit_is_dirty_for_a_changed_script_not_for_a_written_record(tmp_path):
