@@ -117,6 +117,9 @@ def test_the_fingerprint_tells_simd_paths_apart():
     numpy_narrowed = fingerprint(NPY_DISABLE_CPU_FEATURES="AVX512_SPR")
     assert numpy_narrowed["simd"] == plain["simd"]
     assert numpy_narrowed["simd_overrides"] == {"NPY_DISABLE_CPU_FEATURES": "AVX512_SPR"}
+    # A preloaded library can replace MKL's vendor check (benchmarks/mkl_intel_path.c); libm, loaded anyway, moves nothing
+    preloaded = fingerprint(LD_PRELOAD="libm.so.6")
+    assert preloaded["simd"] == plain["simd"] and preloaded["simd_overrides"] == {"LD_PRELOAD": "libm.so.6"}
 
 
 def test_commit_is_dirty_for_a_changed_script_not_for_a_written_record(tmp_path):
