@@ -58,10 +58,10 @@ FINAL_SCALARS = ["losses/value_loss", "losses/policy_loss", "losses/entropy", "v
                  "reward/total", "goals/task_goal"]
 # What makes torch, MKL, oneDNN and NumPy take a narrower SIMD path than the CPU offers. On an AVX-512 machine,
 # ONEDNN_MAX_CPU_ISA=AVX2 (the convolutions) and NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR" (the
-# reward's exp) rerun a record made on an AVX2 one to the last bit; torch's and MKL's changed nothing measured
-# (README, "Why a record does not reproduce"). MKL also picks its kernels by CPU vendor; a preloaded library
-# (benchmarks/mkl_intel_path.c) puts an AMD machine on MKL's Intel path, and with it a record made on an Intel Xeon
-# reruns to the digit, so LD_PRELOAD is part of the path too.
+# reward's exp) rerun a record made on an AVX2 one to the last bit; ATEN_CPU_CAPABILITY and MKL_ENABLE_INSTRUCTIONS
+# changed nothing measured (README, "Why a record does not reproduce"). MKL also picks its kernels by CPU vendor:
+# a preloaded library (benchmarks/mkl_intel_path.c) puts an AMD machine on MKL's Intel path, and with it a record
+# made on an Intel Xeon reruns to the last bit, so LD_PRELOAD is part of the path too.
 SIMD_OVERRIDES = ("ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS", "ONEDNN_MAX_CPU_ISA", "NPY_DISABLE_CPU_FEATURES",
                   "LD_PRELOAD")
 
