@@ -102,6 +102,20 @@ def platform_fingerprint() -> dict:
     return {"cpu": cpu, "cpu_count": os.cpu_count(), **simd, "python": platform.python_version(), **versions}
 
 
+def exact_path_hint(recorded: dict, now: dict) -> Optional[str]:
+    """How to put this machine on the float path a record was made on, where it is known (README, "Why a
+    record does not reproduce"): an Intel record on an AMD machine needs MKL's Intel path; an AVX2 record
+    on an AVX-512 machine needs oneDNN's and NumPy's AVX2 kernels."""
+    overrides = now.get("simd_overrides", {})
+    if "Intel" in recorded.get("cpu", "") and "AMD" in now.get("cpu", "") and "LD_PRELOAD" not in overrides:
+        return ("the record was made on an Intel CPU: to rerun it on its own float path here, gcc -shared -fPIC "
+                "-o /tmp/libmkl_intel_path.so benchmarks/mkl_intel_path.c, then LD_PRELOAD=/tmp/libmkl_intel_path.so")
+    if recorded.get("simd") == "AVX2" and now.get("simd") == "AVX512" and "ONEDNN_MAX_CPU_ISA" not in overrides:
+        return ('the record took the AVX2 path: to rerun it on that path here, ONEDNN_MAX_CPU_ISA=AVX2 '
+                'NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR"')
+    return None
+
+
 def git_commit(root: str = ROOT) -> str:
     """HEAD's hash, with "-dirty" if a tracked file differs from it. The records under
     benchmarks/recorded/ do not count: a sweep writes them itself after its first run."""
@@ -253,6 +267,9 @@ def main(args: Args) -> int:
             f"{k} {record['platform'].get(k)} -> {v}" for k, v in fingerprint.items() if record["platform"].get(k) != v
         ) if not same_platform else "flags are not bit-reproducible"
         print(f"rule: seed-spread tolerance ({why})")
+        hint = exact_path_hint(record["platform"], fingerprint)
+        if hint:
+            print(f"note: {hint}")
     passed = compare(record, now, exact)
     print(f"\n{'PASS' if passed else 'REGRESSION'}: {os.path.basename(script)} {args.tier} tier vs {record_path}")
     return 0 if passed else 1

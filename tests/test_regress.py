@@ -122,6 +122,18 @@ def test_the_fingerprint_tells_simd_paths_apart():
     assert preloaded["simd"] == plain["simd"] and preloaded["simd_overrides"] == {"LD_PRELOAD": "libm.so.6"}
 
 
+def test_the_hint_names_the_records_path_only_where_it_differs():
+    intel = {"cpu": "Intel(R) Xeon(R) Processor"}
+    amd = {"cpu": "AMD EPYC 7B13", "simd": "AVX512"}
+    assert "mkl_intel_path.c" in regress.exact_path_hint(intel, amd)
+    assert regress.exact_path_hint(intel, {**amd, "simd_overrides": {"LD_PRELOAD": "/tmp/libmkl_intel_path.so"}}) is None
+    assert regress.exact_path_hint(intel, {"cpu": "Intel(R) Xeon(R) Processor", "simd": "AVX512"}) is None
+    avx2 = {"cpu": "AMD EPYC 7B13", "simd": "AVX2"}
+    assert "ONEDNN_MAX_CPU_ISA=AVX2" in regress.exact_path_hint(avx2, amd)
+    assert regress.exact_path_hint(avx2, {**amd, "simd_overrides": {"ONEDNN_MAX_CPU_ISA": "AVX2"}}) is None
+    assert regress.exact_path_hint(amd, amd) is None
+
+
 def test_commit_is_dirty_for_a_changed_script_not_for_a_written_record(tmp_path):
     def git(*args):
         subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
