@@ -104,10 +104,11 @@ def platform_fingerprint() -> dict:
 
 def exact_path_hint(recorded: dict, now: dict) -> Optional[str]:
     """How to put this machine on the float path a record was made on, where it is known (README, "Why a
-    record does not reproduce"): an Intel record on an AMD machine needs MKL's Intel path; an AVX2 record
-    on an AVX-512 machine needs oneDNN's and NumPy's AVX2 kernels."""
+    record does not reproduce"): an Intel record on an AMD machine with AVX-512 (the one measured) needs
+    MKL's Intel path; an AVX2 record on an AVX-512 machine needs oneDNN's and NumPy's AVX2 kernels."""
     overrides = now.get("simd_overrides", {})
-    if "Intel" in recorded.get("cpu", "") and "AMD" in now.get("cpu", "") and "LD_PRELOAD" not in overrides:
+    if ("Intel" in recorded.get("cpu", "") and "AMD" in now.get("cpu", "") and now.get("simd") == "AVX512"
+            and "LD_PRELOAD" not in overrides):
         return ("the record was made on an Intel CPU: to rerun it on its own float path here, gcc -shared -fPIC "
                 "-o /tmp/libmkl_intel_path.so benchmarks/mkl_intel_path.c, then LD_PRELOAD=/tmp/libmkl_intel_path.so")
     if recorded.get("simd") == "AVX2" and now.get("simd") == "AVX512" and "ONEDNN_MAX_CPU_ISA" not in overrides:

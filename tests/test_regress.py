@@ -129,6 +129,7 @@ def test_the_hint_names_the_records_path_only_where_it_differs():
     assert regress.exact_path_hint(intel, {**amd, "simd_overrides": {"LD_PRELOAD": "/tmp/libmkl_intel_path.so"}}) is None
     assert regress.exact_path_hint(intel, {"cpu": "Intel(R) Xeon(R) Processor", "simd": "AVX512"}) is None
     avx2 = {"cpu": "AMD EPYC 7B13", "simd": "AVX2"}
+    assert regress.exact_path_hint(intel, avx2) is None  # measured only on an AMD machine with AVX-512
     assert "ONEDNN_MAX_CPU_ISA=AVX2" in regress.exact_path_hint(avx2, amd)
     assert regress.exact_path_hint(avx2, {**amd, "simd_overrides": {"ONEDNN_MAX_CPU_ISA": "AVX2"}}) is None
     assert regress.exact_path_hint(amd, amd) is None
