@@ -25,9 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-import gsf_ppo_cartpole as gsf  # noqa: E402
-from common.checkpoint import load_checkpoint  # noqa: E402
-from random_state_probe import mlp_r2, random_state_sequences, ridge_r2  # noqa: E402
+from random_state_probe import load_pixel_vae, mlp_r2, random_state_sequences, ridge_r2  # noqa: E402
 
 
 def main():
@@ -37,15 +35,7 @@ def main():
     parser.add_argument("--seed", type=int, default=0, help="seed of the random states")
     args = parser.parse_args()
 
-    checkpoint = load_checkpoint(args.checkpoint)
-    run = checkpoint["args"]
-    if run["obs_type"] != "pixels" or run["edges"]:
-        raise SystemExit(f"error: {args.checkpoint} is not an RGB pixel run")
-    vae = gsf.PixelVAE(3, run["latent_dim"])
-    vae.load_state_dict(checkpoint["vae"])
-    vae.eval()
-    latent_stats = checkpoint["normalisers"]["latent"]
-    mean, std = np.asarray(latent_stats["mean"]), np.sqrt(np.asarray(latent_stats["var"]) + 1e-8)
+    run, vae, mean, std = load_pixel_vae(args.checkpoint)
 
     # one frame per state: no action is taken, so the frame shows exactly the drawn positions
     frames, states = random_state_sequences(args.states, 1, 1, np.random.default_rng(args.seed))

@@ -81,6 +81,19 @@ def mlp_r2(inputs, targets, num_train, steps=3000):
     return (1 - (residual ** 2).mean(0) / y[num_train:].var(0)).numpy()
 
 
+def load_pixel_vae(path: str):
+    """(the run's args, its VAE in eval mode, the latent mean and std the policy standardises by) from a pixel checkpoint."""
+    checkpoint = load_checkpoint(path)
+    run = checkpoint["args"]
+    if run["obs_type"] != "pixels" or run["edges"]:
+        raise SystemExit(f"error: {path} is not an RGB pixel run")
+    vae = gsf.PixelVAE(3, run["latent_dim"])
+    vae.load_state_dict(checkpoint["vae"])
+    vae.eval()
+    latent_stats = checkpoint["normalisers"]["latent"]
+    return run, vae, np.asarray(latent_stats["mean"]), np.sqrt(np.asarray(latent_stats["var"]) + 1e-8)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoint", help="a cartpole pixel run's checkpoint (final.ckpt or last.ckpt)")
@@ -89,16 +102,8 @@ def main():
     parser.add_argument("--seed", type=int, default=0, help="seed of the random states and actions")
     args = parser.parse_args()
 
-    checkpoint = load_checkpoint(args.checkpoint)
-    run = checkpoint["args"]
-    if run["obs_type"] != "pixels" or run["edges"]:
-        raise SystemExit(f"error: {args.checkpoint} is not an RGB pixel run")
+    run, vae, mean, std = load_pixel_vae(args.checkpoint)
     stack, repeat = run["latent_stack"], args.action_repeat or run["action_repeat"]
-    vae = gsf.PixelVAE(3, run["latent_dim"])
-    vae.load_state_dict(checkpoint["vae"])
-    vae.eval()
-    latent_stats = checkpoint["normalisers"]["latent"]
-    mean, std = np.asarray(latent_stats["mean"]), np.sqrt(np.asarray(latent_stats["var"]) + 1e-8)
 
     frames, states = random_state_sequences(args.sequences, stack, repeat, np.random.default_rng(args.seed))
     with torch.no_grad():
