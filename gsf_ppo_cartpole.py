@@ -120,8 +120,8 @@ class Args:
     """VAE updates after each PPO rollout (8 cost 21% of the loop's time, 2 cost 7%: benchmarks/throughput.py)"""
     vae_freeze_step: int = 0
     """env step from which the VAE stops learning, so the policy's input holds still (0: never, as the thesis)"""
-    state_decoder_std: float = 0.1
-    """std of the state VAE's Gaussian decoder (1.0 collapses the latent at beta 4: KL 0.000)"""
+    state_decoder_std: float = 0.03
+    """std of the state VAE's Gaussian decoder (1.0 collapses the latent; 0.03 beat 0.1 on 9 of 10 seeds: README)"""
 
     # --- goal space [4.2] and learning progress [4.3.3] ---
     num_goals: int = 16

@@ -121,7 +121,7 @@ class Args:
     vae_freeze_step: int = 0
     """env step from which the VAE stops learning, so the policy's input holds still (0: never, as the thesis)"""
     state_decoder_std: float = 0.1
-    """std of the state VAE's Gaussian decoder (1.0 collapses the latent at beta 4: KL 0.000)"""
+    """std of the state VAE's Gaussian decoder (1.0 collapses the latent; hopper scores ~0 at 0.03 and 0.1: README)"""
 
     # --- goal space [4.2] and learning progress [4.3.3] ---
     num_goals: int = 16
