@@ -90,12 +90,44 @@ def paired_difference(seeds: dict, full_seeds: dict) -> str:
     return f"{np.mean(diffs):+.1f} ± {np.std(diffs, ddof=1) / np.sqrt(len(diffs)):.1f} ({len(diffs)})"
 
 
-def table(record: dict) -> str:
+def as_flag(name: str, value) -> str:
+    """One Args field as the command line spells it (tyro: dashes, --x / --no-x for a bool)."""
+    flag = name.replace("_", "-")
+    if isinstance(value, bool):
+        return f"--{flag}" if value else f"--no-{flag}"
+    if isinstance(value, list):
+        return f"--{flag} {' '.join(str(v) for v in value)}"
+    return f"--{flag} {value}"
+
+
+def earlier_defaults(recorded: dict, today: dict) -> tuple[list[str], list[str]]:
+    """What a row's runs had that the script's defaults no longer give: the flags that set each changed default
+    back, and the fields the record does not hold (added to the script after the row ran)."""
+    flags = [as_flag(k, v) for k, v in sorted(recorded.items()) if k in today and today[k] != v]
+    return flags, sorted(k for k in today if k not in recorded)
+
+
+def table(record: dict, today: Optional[dict] = None) -> str:
+    """The record as a markdown table; given the script's defaults now (`today`), a line above it names the rows
+    recorded under other defaults and the flags that rerun them, since "(defaults)" then means the old ones."""
     budgets = sorted({" ".join(e["flags"][:4]) for e in record["variants"].values() if e["seeds"]})
-    lines = [f"runs: {', '.join(budgets)} (flags beyond the variant's below; score: mean eval return, last third)", "",
-             "| variant | flags | score per seed | mean ± std | against full, paired (n seeds) | "
-             "final eval return per seed |",
-             "|---|---|---|---|---|---|"]
+    lines = [f"runs: {', '.join(budgets)} (flags beyond the variant's below; score: mean eval return, last third)"]
+    stale = {}
+    for name in VARIANTS:
+        entry = record["variants"].get(name)
+        if today is not None and entry and entry["seeds"] and "defaults" in entry:
+            flags, missing = earlier_defaults(entry["defaults"], today)
+            if flags or missing:
+                stale.setdefault((tuple(flags), tuple(missing)), []).append(name)
+    recorded = [name for name in VARIANTS if record["variants"].get(name, {}).get("seeds")]
+    for (flags, missing), names in stale.items():
+        line = f"{'every row' if names == recorded else ', '.join(names)}: recorded under other script defaults than today's"
+        line += f"; add `{' '.join(flags)}` to rerun them" if flags else ""
+        line += f" (fields the record predates: {', '.join(missing)})" if missing else ""
+        lines.append(line)
+    lines += ["", "| variant | flags | score per seed | mean ± std | against full, paired (n seeds) | "
+              "final eval return per seed |",
+              "|---|---|---|---|---|---|"]
     full = record["variants"].get("full", {}).get("seeds", {})
     for name in VARIANTS:
         entry = record["variants"].get(name)
@@ -127,7 +159,7 @@ def main(args: Args) -> int:
         with open(record_path) as f:
             record = json.load(f)
     if args.table_only:
-        print(table(record))
+        print(table(record, script_defaults(script)))
         return 0
     base = ["--total-timesteps", str(args.total_timesteps), "--eval-every", str(args.eval_every),
             "--checkpoint-every", "0", *args.flags.split()]
@@ -156,7 +188,7 @@ def main(args: Args) -> int:
             os.replace(record_path + ".tmp", record_path)
             print(f"{name} seed {seed}: score {seed_score(result['evals']):.1f}, "
                   f"final {result['evals'][-1]['episodic_return']:.1f}, {result['wall_seconds']:.0f} s", flush=True)
-    print(table(record))
+    print(table(record, defaults))
     return 0
 
 

@@ -104,6 +104,25 @@ def test_ablation_table_pairs_each_row_with_the_full_method_on_shared_seeds():
     assert rows["pure-intrinsic"][4] == "+10.0 (1)"
 
 
+def test_ablation_table_names_rows_recorded_under_earlier_defaults():
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import ablate
+
+    run = {"evals": [{"episodic_return": 1.0}] * 3}
+    today = {"num_goals": 4, "goal_conditioned": True, "beta": 4.0, "end_attempt_on_reach": False}
+    record = {"variants": {
+        "full": {"flags": [], "defaults": {"num_goals": 16, "goal_conditioned": False, "beta": 4.0}, "seeds": {"1": run}},
+        "no-novelty": {"flags": [], "defaults": dict(today), "seeds": {"1": run}},
+    }}
+    lines = ablate.table(record, today).splitlines()
+    assert ("full: recorded under other script defaults than today's; add `--no-goal-conditioned --num-goals 16` "
+            "to rerun them (fields the record predates: end_attempt_on_reach)") in lines
+    assert not any(line.startswith("no-novelty") or line.startswith("every row") for line in lines)
+    record["variants"]["no-novelty"]["defaults"] = record["variants"]["full"]["defaults"]
+    assert any(line.startswith("every row: recorded under other") for line in ablate.table(record, today).splitlines())
+    assert "recorded under" not in ablate.table(record)  # no defaults given: nothing to compare with
+
+
 def test_vae_probe_prints_kl_and_both_probes():
     cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "vae_probe.py"), "--num-frames", "600", "--updates", "5",
            "--foreground-weight", "15"]
