@@ -11,8 +11,9 @@ Run:  python gsf_ppo_cartpole.py                      # pixels, 1M env steps
       python gsf_ppo_cartpole.py --obs-type state     # proprioceptive state, fast on a CPU
 
 Choices this file makes where the thesis is silent (each is a flag):
-  * Goals: 16 k-means centroids, refreshed every 20k env steps, warm-started from the previous
-    centroids so goal i stays goal i; reach radius = median member distance to the centroid.
+  * Goals: 4 k-means centroids (16 before: four scored higher from pixels, README "Four goals as
+    cartpole's default"), refreshed every 20k env steps, warm-started from the previous centroids
+    so goal i stays goal i; reach radius = median member distance to the centroid.
   * An attempt at a goal lasts --goal-horizon decisions or to the episode's end, and succeeds if
     the latent enters the goal's radius on the way; the goal is kept after it is reached, so the
     policy also learns to stay there (--end-attempt-on-reach: the next goal at once).
@@ -124,8 +125,8 @@ class Args:
     """std of the state VAE's Gaussian decoder (1.0 collapses the latent; 0.03 beat 0.1 on 9 of 10 seeds: README)"""
 
     # --- goal space [4.2] and learning progress [4.3.3] ---
-    num_goals: int = 16
-    """k of k-means: the number of goals"""
+    num_goals: int = 4
+    """k of k-means: the number of goals (the thesis leaves k open; 4 beat 16 from pixels: README)"""
     goal_refresh_every: int = 20_000
     """env steps between k-means refreshes of the goal space"""
     kmeans_sample: int = 4_096
