@@ -7,8 +7,10 @@
 Each variant is the script's defaults plus a few flags (VARIANTS below). Every finished run is
 written at once to the record (default benchmarks/recorded/<script>.ablation.json) with its
 command, commit, machine and every eval point, so a killed sweep picks up where it stopped: a
-variant and seed already recorded under the same flags and the same script defaults is not run again
-(a row recorded before the script's defaults changed is run afresh).
+variant and seed already recorded under the same flags and the same script defaults is not run again.
+A row recorded under other flags or script defaults does not belong with new runs: the sweep stops
+before running anything and names it, and --replace-stale starts such rows afresh (their old runs
+are dropped from the record).
 
 Score of a run: its mean eval return over the last third of the eval points (as in regress.py);
 the table shows it per seed, the mean and std across seeds (population std), the difference from the
@@ -66,6 +68,8 @@ class Args:
     """keep the runs' folders here (default: a temporary folder)"""
     table_only: bool = False
     """print the table of the record and run nothing"""
+    replace_stale: bool = False
+    """start afresh the rows recorded under other flags or script defaults (default: stop and name them)"""
 
 
 def script_defaults(script: str) -> dict:
@@ -165,6 +169,15 @@ def main(args: Args) -> int:
             "--checkpoint-every", "0", *args.flags.split()]
     run_dir = args.run_dir or tempfile.mkdtemp(prefix="ablate_")
     defaults = script_defaults(script)
+    stale = [name for name in args.variants or list(VARIANTS) if record["variants"].get(name, {}).get("seeds")
+             and (record["variants"][name]["flags"] != base + VARIANTS[name][0]
+                  or record["variants"][name].get("defaults") != defaults)]
+    if stale and not args.replace_stale:
+        # Rerunning would drop the recorded seeds of these rows: a record is results, so say so and run nothing.
+        print(f"{record_path}: rows {', '.join(stale)} were recorded under other flags or script defaults than this "
+              f"sweep's; new runs would replace their seeds. Use another --record, or --replace-stale to start them "
+              f"afresh (--table-only shows the flags that rerun them as recorded).")
+        return 2
     for name in args.variants or list(VARIANTS):
         flags = base + VARIANTS[name][0]
         entry = record["variants"].setdefault(name, {"flags": flags, "defaults": defaults,

@@ -72,13 +72,20 @@ def test_ablate_records_each_run_and_skips_what_is_recorded(tmp_path):
     assert "| plain-ppo-on-latents |" in result.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert again.stdout.count("already recorded, skipped") == 2
-    # a row recorded under other script defaults is run afresh, the other row is kept
+    # a row recorded under other script defaults stops the sweep before it runs anything, the record untouched ...
     recorded = json.load(open(record))
     recorded["variants"]["full"]["defaults"]["action_repeat"] += 1
     json.dump(recorded, open(record, "w"))
-    third = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    before = open(record).read()
+    refused = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    assert refused.returncode == 2 and "rows full were recorded under other" in refused.stdout, refused.stdout[-2000:]
+    assert open(record).read() == before
+    # ... and with --replace-stale that row is run afresh, the other row kept
+    third = subprocess.run(cmd + ["--replace-stale"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert third.returncode == 0 and third.stdout.count("already recorded, skipped") == 1, third.stdout[-2000:]
     assert "plain-ppo-on-latents seed 1: already recorded, skipped" in third.stdout
+    assert json.load(open(record))["variants"]["full"]["defaults"]["action_repeat"] == recorded["variants"]["full"][
+        "defaults"]["action_repeat"] - 1
 
 
 def test_ablation_table_pairs_each_row_with_the_full_method_on_shared_seeds():
